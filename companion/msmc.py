@@ -1,0 +1,317 @@
+"""The adaptive multiple-sliding-mode controller (MSMC) of the paper, on MRPs.
+
+Position loop: eq. (9) with the adaptive mass law (10); attitude loop: eq. (12)
+with the adaptive inertia law (13), as corrected in docs/derivation.md.
+``MsmcController.step(t, state, reference)`` is pure: it reads the state and
+reference, updates its own estimates m_hat and xi_hat, and returns thrust,
+torque, the body-rate command and every internal signal. No I/O, no clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from companion import config
+from companion.config import ConfigError, param
+from companion.mrp import cross, dcm_to_mrp, mrp_kinematics, mrp_relative, mrp_to_dcm, skew, vee
+from companion.state import Reference, VehicleState
+
+DERIVATIVE_SOURCES = ("attitude", "thrust_vector")
+
+
+@dataclass(frozen=True)
+class MsmcConfig:
+    """Gains and limits of the MSMC (``[msmc]`` in ``config/controller.toml``)."""
+
+    k1: float = param(1.5, 0.01, 50.0, doc="position manifold gain, 1/s")
+    k2: float = param(3.0, 0.01, 100.0, doc="velocity manifold gain, N s/m")
+    c: float = param(1.5, 1.0, 100.0, doc="robust gain factor (c > 1)")
+    eta1: float = param(0.35, 0.0, 50.0, doc="bound of |d1|/m, m/s^2")
+    delta: float = param(0.05, 1e-4, 10.0, doc="robust-term smoothing (rho = delta), m/s")
+    gamma: float = param(0.05, 0.0, 100.0, doc="mass adaptation gain")
+    k3: float = param(24.0, 0.1, 500.0, doc="attitude manifold gain, rad/s")
+    k4: float = param(0.6, 0.001, 50.0, doc="rate manifold gain, N m s")
+    eta2: float = param(0.025, 0.0, 10.0, doc="bound of each |d2| component, N m")
+    phi: float = param(0.05, 0.0, 10.0, doc="boundary layer of sgn(s4), rad/s; 0 = pure sgn")
+    gamma_inertia: tuple[float, ...] = param((0.001, 0.001, 0.001), 0.0, 100.0, length=3,
+                                             doc="inertia adaptation gains 1/Gamma")
+    mass_initial: float = param(1.0, 0.01, 100.0, doc="m_hat(0), kg")
+    inertia_initial: tuple[float, ...] = param((0.025, 0.025, 0.030), 1e-6, 100.0, length=3,
+                                               doc="xi_hat(0), kg m^2")
+    mass_range: tuple[float, ...] = param((0.2, 10.0), 0.001, 1000.0, length=2, doc="projection of m_hat, kg")
+    inertia_scale_range: tuple[float, ...] = param((0.25, 4.0), 0.01, 100.0, length=2,
+                                                   doc="projection of xi_hat relative to xi_hat(0)")
+    derivative_source: str = param("attitude", choices=DERIVATIVE_SOURCES)
+    freeze_adaptation_on_saturation: bool = param(True)
+    tilt_max_deg: float = param(45.0, 1.0, 89.0, doc="limit on the tilt of n_d, deg")
+    thrust_max: float = param(20.0, 0.1, 10000.0, doc="thrust the vehicle can give, N")
+
+    def validate(self, where: str) -> None:
+        lo, hi = self.mass_range
+        if not lo < hi or not lo <= self.mass_initial <= hi:
+            raise ConfigError(f"{where} mass_range: must contain mass_initial={self.mass_initial:g}, "
+                              f"got [{lo:g}, {hi:g}]")
+        lo, hi = self.inertia_scale_range
+        if not lo <= 1.0 <= hi:
+            raise ConfigError(f"{where} inertia_scale_range: must contain 1, got [{lo:g}, {hi:g}]")
+
+
+def load_msmc_config(path: str | Path | None = None) -> MsmcConfig:
+    """The ``[msmc]`` table of a controller file (default ``config/controller.toml``)."""
+    return config.load(MsmcConfig, path or config.CONFIG_DIR / "controller.toml", "msmc")
+
+
+# Indices into the packed gains array of the compiled kernel.
+(G_K1, G_K2, G_C, G_ETA1, G_DELTA, G_GAMMA, G_K3, G_K4, G_ETA2, G_PHI, G_GRAVITY,
+ G_TILT_COS, G_SOURCE) = range(13)
+
+# Layout of the kernel's signal vector (see Signals).
+SIGNAL_NAMES = (
+    ("s1", 3), ("s2", 3), ("s3", 3), ("s4", 3), ("sigma_d", 3), ("sigma_tilde", 3),
+    ("omega_d", 3), ("omega_d_dot", 3), ("omega_c", 3), ("tau_d", 3), ("thrust_vector", 3),
+)
+SIGNAL_SLICES = {}
+_offset = 0
+for _name, _n in SIGNAL_NAMES:
+    SIGNAL_SLICES[_name] = slice(_offset, _offset + _n)
+    _offset += _n
+SIGNAL_SIZE = _offset + 1  # + T_d
+SIG_THRUST = _offset
+
+
+@njit(cache=True)
+def _unit_with_derivatives(u, du, ddu):
+    """u/|u| and its first two time derivatives."""
+    n2 = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    n = np.sqrt(n2)
+    ud = u[0] * du[0] + u[1] * du[1] + u[2] * du[2]
+    dd = du[0] * du[0] + du[1] * du[1] + du[2] * du[2] + u[0] * ddu[0] + u[1] * ddu[1] + u[2] * ddu[2]
+    n3 = n2 * n
+    b = u / n
+    db = du / n - u * (ud / n3)
+    ddb = ddu / n - du * (2.0 * ud / n3) - u * (dd / n3) + u * (3.0 * ud * ud / (n3 * n2))
+    return b, db, ddb
+
+
+@njit(cache=True)
+def _smooth_unit(s, ds, dds, delta):
+    """beta(s) = s / sqrt(|s|^2 + delta^2) and its first two time derivatives."""
+    q = s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + delta * delta
+    r = 1.0 / np.sqrt(q)
+    sd = s[0] * ds[0] + s[1] * ds[1] + s[2] * ds[2]
+    dd = ds[0] * ds[0] + ds[1] * ds[1] + ds[2] * ds[2] + s[0] * dds[0] + s[1] * dds[1] + s[2] * dds[2]
+    r3 = r * r * r
+    dr = -r3 * sd
+    ddr = 3.0 * r3 * r * r * sd * sd - r3 * dd
+    return r * s, r * ds + dr * s, r * dds + 2.0 * dr * ds + ddr * s
+
+
+@njit(cache=True)
+def desired_attitude(f, df, ddf, yaw, yaw_rate, yaw_acc):
+    """R_d (body to NED) with body z along f, heading ``yaw``; omega_d, omega_d_dot in the desired frame."""
+    b3, db3, ddb3 = _unit_with_derivatives(f, df, ddf)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    c = np.array([cy, sy, 0.0])
+    dc = np.array([-sy * yaw_rate, cy * yaw_rate, 0.0])
+    ddc = np.array([-sy * yaw_acc - cy * yaw_rate * yaw_rate, cy * yaw_acc - sy * yaw_rate * yaw_rate, 0.0])
+    w = cross(b3, c)
+    dw = cross(db3, c) + cross(b3, dc)
+    ddw = cross(ddb3, c) + 2.0 * cross(db3, dc) + cross(b3, ddc)
+    b2, db2, ddb2 = _unit_with_derivatives(w, dw, ddw)
+    b1 = cross(b2, b3)
+    db1 = cross(db2, b3) + cross(b2, db3)
+    ddb1 = cross(ddb2, b3) + 2.0 * cross(db2, db3) + cross(b2, ddb3)
+    rd = np.empty((3, 3))
+    drd = np.empty((3, 3))
+    ddrd = np.empty((3, 3))
+    for i in range(3):
+        rd[i, 0], rd[i, 1], rd[i, 2] = b1[i], b2[i], b3[i]
+        drd[i, 0], drd[i, 1], drd[i, 2] = db1[i], db2[i], db3[i]
+        ddrd[i, 0], ddrd[i, 1], ddrd[i, 2] = ddb1[i], ddb2[i], ddb3[i]
+    omega_d = vee(rd.T @ drd)
+    omega_d_dot = vee(rd.T @ ddrd)
+    return rd, omega_d, omega_d_dot
+
+
+@njit(cache=True)
+def msmc_kernel(pos, vel, sigma, omega, ref_pos, ref_vel, ref_acc, ref_jerk, ref_snap,
+                yaw, yaw_rate, yaw_acc, m_hat, xi_hat, gains, signals):
+    """One evaluation of the control laws; fills ``signals``, returns (m_hat_dot, xi_hat_dot).
+
+    Frames: positions NED, sigma body-to-NED, omega body FRD. Equation numbers
+    refer to the paper; corrections are in docs/derivation.md.
+    """
+    k1, k2, c, eta1, delta = gains[G_K1], gains[G_K2], gains[G_C], gains[G_ETA1], gains[G_DELTA]
+    gamma, k3, k4, eta2, phi, g = gains[G_GAMMA], gains[G_K3], gains[G_K4], gains[G_ETA2], gains[G_PHI], gains[G_GRAVITY]
+    e3 = np.array([0.0, 0.0, 1.0])
+
+    # Position loop, eq. (9)-(10): s1 = xi - x_d, s2 = v_tilde + k1 s1 (D4: alpha1_dot = -k1 v_tilde).
+    s1 = pos - ref_pos
+    v_err = vel - ref_vel
+    s2 = v_err + k1 * s1
+    ce = c * eta1
+    beta, _, _ = _smooth_unit(s2, np.zeros(3), np.zeros(3), delta)
+    phi_vec = g * e3 - ref_acc + k1 * v_err + ce * beta
+    f = m_hat * phi_vec + s1 + k2 * s2
+    m_hat_dot = gamma * (s2[0] * phi_vec[0] + s2[1] * phi_vec[1] + s2[2] * phi_vec[2])
+
+    # Vehicle acceleration and jerk estimates for the analytic derivatives of f.
+    r = mrp_to_dcm(sigma)
+    thrust = np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+    n_body = r[:, 2].copy()
+    use_attitude = gains[G_SOURCE] < 0.5
+    if use_attitude:
+        acc = g * e3 - n_body * (thrust / m_hat)
+    else:
+        acc = g * e3 - f / m_hat
+    a_err = acc - ref_acc
+    ds2 = a_err + k1 * v_err
+    _, dbeta, _ = _smooth_unit(s2, ds2, np.zeros(3), delta)
+    dphi = -ref_jerk + k1 * a_err + ce * dbeta
+    df = m_hat_dot * phi_vec + m_hat * dphi + v_err + k2 * ds2
+    if use_attitude:
+        dthrust = (f[0] * df[0] + f[1] * df[1] + f[2] * df[2]) / thrust
+        jerk = -(n_body * dthrust + r @ cross(omega, e3) * thrust) / m_hat + n_body * (thrust * m_hat_dot / (m_hat * m_hat))
+    else:
+        jerk = -df / m_hat + f * (m_hat_dot / (m_hat * m_hat))
+    j_err = jerk - ref_jerk
+    dds2 = j_err + k1 * a_err
+    _, _, ddbeta = _smooth_unit(s2, ds2, dds2, delta)
+    ddphi = -ref_snap + k1 * j_err + ce * ddbeta
+    dm_hat_dot = gamma * (ds2[0] * phi_vec[0] + ds2[1] * phi_vec[1] + ds2[2] * phi_vec[2]
+                          + s2[0] * dphi[0] + s2[1] * dphi[1] + s2[2] * dphi[2])
+    ddf = dm_hat_dot * phi_vec + 2.0 * m_hat_dot * dphi + m_hat * ddphi + a_err + k2 * dds2
+
+    # Tilt limit on the thrust direction n_d (keeps the vertical component).
+    horiz = np.sqrt(f[0] * f[0] + f[1] * f[1])
+    tilt_cos = gains[G_TILT_COS]
+    max_horiz = max(f[2], 1e-3) * np.sqrt(1.0 - tilt_cos * tilt_cos) / tilt_cos
+    if f[2] <= 1e-3 or horiz > max_horiz:
+        f_lim = f.copy()
+        f_lim[2] = max(f[2], 1e-3 * m_hat * g)
+        max_horiz = f_lim[2] * np.sqrt(1.0 - tilt_cos * tilt_cos) / tilt_cos
+        if horiz > max_horiz:
+            f_lim[0] *= max_horiz / horiz
+            f_lim[1] *= max_horiz / horiz
+        f = f_lim
+        thrust = np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+
+    # Desired attitude from n_d = f/|f| and yaw; omega_d analytically (D2: n_d is R_d's third column).
+    rd, omega_d, omega_d_dot = desired_attitude(f, df, ddf, yaw, yaw_rate, yaw_acc)
+    sigma_d = dcm_to_mrp(rd)
+
+    # Attitude loop, eq. (12)-(13): s3 = sigma_tilde, s4 = omega_tilde + k3 s3.
+    s3 = mrp_relative(sigma, sigma_d)
+    re = rd.T @ r                      # R(sigma_tilde): body to desired frame (D3)
+    omega_d_body = re.T @ omega_d      # omega_d expressed in the body frame
+    omega_tilde = omega - omega_d_body
+    omega_c = omega_d_body - k3 * s3   # the s4 = 0 manifold
+    s4 = omega - omega_c
+    # Derivative of omega_c: d/dt(Re^T omega_d) - k3 G(s3) omega_tilde (D5, D6).
+    omega_c_dot = re.T @ omega_d_dot - cross(omega_tilde, omega_d_body) - k3 * (mrp_kinematics(s3) @ omega_tilde)
+    j_hat = xi_hat
+    switching = np.empty(3)
+    for i in range(3):
+        if phi > 0.0:
+            switching[i] = min(1.0, max(-1.0, s4[i] / phi))
+        else:
+            switching[i] = np.sign(s4[i])
+    tau = j_hat * omega_c_dot + cross(omega, j_hat * omega) - k4 * s4 - s3 - eta2 * switching
+    # xi_hat_dot = -Gamma^-1 (S(omega) L(omega) + L(omega_c_dot))^T s4 (D6).
+    regressor = skew(omega) * omega.reshape(1, 3)
+    for i in range(3):
+        regressor[i, i] += omega_c_dot[i]
+    xi_hat_dot = -(regressor.T @ s4)
+
+    signals[0:3] = s1
+    signals[3:6] = s2
+    signals[6:9] = s3
+    signals[9:12] = s4
+    signals[12:15] = sigma_d
+    signals[15:18] = s3
+    signals[18:21] = omega_d
+    signals[21:24] = omega_d_dot
+    signals[24:27] = omega_c
+    signals[27:30] = tau
+    signals[30:33] = f
+    signals[33] = thrust
+    return m_hat_dot, xi_hat_dot
+
+
+@dataclass
+class ControlOutput:
+    """What one controller step produces (SI units; thrust along body -z)."""
+
+    thrust: float                # T_d [N]
+    torque: np.ndarray           # tau_d [N m], body FRD
+    omega_c: np.ndarray          # body-rate command [rad/s], body FRD
+    signals: dict                # internal signals by name (see SIGNAL_NAMES, plus m_hat, xi_hat)
+    saturated: bool = False      # thrust beyond the configured limit
+
+    @property
+    def m_hat(self) -> float:
+        return self.signals["m_hat"]
+
+    @property
+    def xi_hat(self) -> np.ndarray:
+        return self.signals["xi_hat"]
+
+
+class MsmcController:
+    """Adaptive multiple-sliding-mode cascade: ``step(t, state, reference) -> ControlOutput``."""
+
+    name = "msmc"
+
+    def __init__(self, cfg: MsmcConfig | None = None, gravity: float = 9.81):
+        self.config = cfg or MsmcConfig()
+        c = self.config
+        self._gains = np.array([c.k1, c.k2, c.c, c.eta1, c.delta, c.gamma, c.k3, c.k4, c.eta2, c.phi,
+                                gravity, np.cos(np.radians(c.tilt_max_deg)),
+                                float(DERIVATIVE_SOURCES.index(c.derivative_source))])
+        self._gamma_inertia = np.array(c.gamma_inertia)
+        self._xi0 = np.array(c.inertia_initial)
+        self._signals = np.zeros(SIGNAL_SIZE)
+        self.reset()
+
+    def reset(self, m_hat: float | None = None, xi_hat=None) -> None:
+        """Restart the estimates (default: the configured initial values)."""
+        c = self.config
+        self.m_hat = float(np.clip(m_hat if m_hat is not None else c.mass_initial, *c.mass_range))
+        self.xi_hat = np.array(xi_hat if xi_hat is not None else c.inertia_initial, dtype=np.float64)
+        self._t_prev: float | None = None
+        self._m_hat_dot = 0.0
+        self._xi_hat_dot = np.zeros(3)
+
+    def _adapt(self, t: float, frozen: bool) -> None:
+        if self._t_prev is not None and not frozen:
+            dt = min(max(t - self._t_prev, 0.0), 0.1)
+            c = self.config
+            self.m_hat = min(max(self.m_hat + dt * self._m_hat_dot, c.mass_range[0]), c.mass_range[1])
+            lo, hi = c.inertia_scale_range
+            self.xi_hat = np.clip(self.xi_hat + dt * self._gamma_inertia * self._xi_hat_dot,
+                                  lo * self._xi0, hi * self._xi0)
+        self._t_prev = t
+
+    def step(self, t: float, state: VehicleState, ref: Reference, actuator_saturated: bool = False) -> ControlOutput:
+        """Control for time t [s] (any clock, monotonic) from state and reference."""
+        frozen = actuator_saturated and self.config.freeze_adaptation_on_saturation
+        self._adapt(t, frozen)
+        sig = self._signals
+        self._m_hat_dot, self._xi_hat_dot = msmc_kernel(
+            state.position, state.velocity, state.sigma, state.omega,
+            ref.position, ref.velocity, ref.acceleration, ref.jerk, ref.snap,
+            float(ref.yaw), float(ref.yaw_rate), float(ref.yaw_acceleration),
+            self.m_hat, self.xi_hat, self._gains, sig)
+        thrust = float(sig[SIG_THRUST])
+        saturated = thrust > self.config.thrust_max
+        if saturated and self.config.freeze_adaptation_on_saturation:
+            self._m_hat_dot = 0.0
+            self._xi_hat_dot[:] = 0.0
+        signals = {name: sig[s].copy() for name, s in SIGNAL_SLICES.items()}
+        signals["m_hat"] = self.m_hat
+        signals["xi_hat"] = self.xi_hat.copy()
+        return ControlOutput(thrust, signals["tau_d"], signals["omega_c"], signals, saturated)

@@ -1,0 +1,51 @@
+"""The vehicle state and the reference (flat output) the controllers work on."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.mrp import mrp_to_quat, quat_to_mrp
+
+
+@dataclass
+class VehicleState:
+    """Position [m] and velocity [m/s] in NED, attitude MRP (body FRD to NED), body rate [rad/s] in FRD."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    sigma: np.ndarray
+    omega: np.ndarray
+
+    @classmethod
+    def from_quaternion(cls, position, velocity, q_wxyz, omega) -> "VehicleState":
+        return cls(np.asarray(position, dtype=np.float64), np.asarray(velocity, dtype=np.float64),
+                   quat_to_mrp(np.asarray(q_wxyz, dtype=np.float64)), np.asarray(omega, dtype=np.float64))
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        return mrp_to_quat(self.sigma)
+
+    def is_finite(self) -> bool:
+        return bool(np.isfinite(self.position).all() and np.isfinite(self.velocity).all()
+                    and np.isfinite(self.sigma).all() and np.isfinite(self.omega).all())
+
+
+@dataclass
+class Reference:
+    """Desired position [m] in NED and its first four derivatives, yaw [rad] and its two rates."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+    snap: np.ndarray
+    yaw: float = 0.0
+    yaw_rate: float = 0.0
+    yaw_acceleration: float = 0.0
+
+    @classmethod
+    def hold(cls, position, yaw: float = 0.0) -> "Reference":
+        z = np.zeros(3)
+        return cls(np.asarray(position, dtype=np.float64), z, z.copy(), z.copy(), z.copy(), float(yaw))
