@@ -1,0 +1,251 @@
+"""Reference trajectories: position in NED with four derivatives, yaw with two.
+
+Every trajectory is a sequence of segments on one time axis. ``sample(t)`` gives a
+``Reference``; ``sample_many(times)`` gives the same for an array of times, as
+arrays (used by the in-process simulation to precompute a whole flight).
+Segments begin and end at rest except where a periodic curve ramps its phase up
+and down smoothly, so every derivative the controller needs exists analytically.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.state import Reference
+
+DERIVS = 5  # position, velocity, acceleration, jerk, snap
+
+
+def _rest_to_rest_coeffs(order: int) -> np.ndarray:
+    """Polynomial s(tau) on [0, 1] from 0 to 1 with zero derivatives 1..(order-1)/2 at both ends."""
+    if order == 5:   # minimum jerk
+        return np.array([0, 0, 0, 10, -15, 6], dtype=float)
+    if order == 7:   # minimum snap
+        return np.array([0, 0, 0, 0, 35, -84, 70, -20], dtype=float)
+    raise ValueError("order must be 5 (minimum jerk) or 7 (minimum snap)")
+
+
+def _poly_derivs(coeffs: np.ndarray, tau: np.ndarray, scale: float) -> np.ndarray:
+    """s and its first four time derivatives, tau = t/T in [0, 1], scale = 1/T; shape (5, n)."""
+    out = np.zeros((DERIVS, tau.size))
+    c = coeffs.copy()
+    factor = 1.0
+    for k in range(DERIVS):
+        out[k] = np.polyval(c[::-1], tau) * factor
+        c = (c * np.arange(c.size))[1:] if c.size > 1 else np.zeros(1)
+        factor *= scale
+    return out
+
+
+def _smoothstep(tau: np.ndarray, scale: float, order: int = 5) -> np.ndarray:
+    t = np.clip(tau, 0.0, 1.0)
+    d = _poly_derivs(_rest_to_rest_coeffs(order), t, scale)
+    outside = (tau <= 0.0) | (tau >= 1.0)
+    d[1:, outside] = 0.0
+    return d
+
+
+class Segment:
+    """One piece of a trajectory lasting ``duration`` seconds; ``phase`` names it."""
+
+    duration: float
+    phase: str
+
+    @property
+    def end(self) -> np.ndarray:
+        return self.evaluate(np.array([self.duration]))[0][0, :, 0]
+
+    @property
+    def end_yaw(self) -> float:
+        return float(self.evaluate(np.array([self.duration]))[1][0, 0])
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pos derivs (5, 3, n), yaw derivs (3, n)) at local times t in [0, duration]."""
+        raise NotImplementedError
+
+
+@dataclass
+class Hold(Segment):
+    """Stay at ``position`` with heading ``yaw`` (a step reference if the vehicle is elsewhere)."""
+
+    position: np.ndarray
+    duration: float
+    yaw: float = 0.0
+    phase: str = "hold"
+
+    def evaluate(self, t):
+        p = np.zeros((DERIVS, 3, t.size))
+        p[0] = np.asarray(self.position, dtype=float)[:, None]
+        y = np.zeros((3, t.size))
+        y[0] = self.yaw
+        return p, y
+
+
+@dataclass
+class Line(Segment):
+    """Rest-to-rest motion from ``start`` to ``stop`` (minimum jerk, order 5, or minimum snap, order 7)."""
+
+    start: np.ndarray
+    stop: np.ndarray
+    duration: float
+    yaw: float = 0.0
+    yaw_stop: float | None = None
+    order: int = 5
+    phase: str = "move"
+
+    def evaluate(self, t):
+        s = _smoothstep(t / self.duration, 1.0 / self.duration, self.order)
+        a, b = np.asarray(self.start, float), np.asarray(self.stop, float)
+        p = s[:, None, :] * (b - a)[None, :, None]
+        p[0] += a[:, None]
+        y = np.zeros((3, t.size))
+        y_end = self.yaw if self.yaw_stop is None else self.yaw_stop
+        y[:] = s[:3] * (y_end - self.yaw)
+        y[0] += self.yaw
+        return p, y
+
+
+@dataclass
+class PeriodicCurve(Segment):
+    """A closed curve flown with a phase that ramps up and down smoothly.
+
+    ``shape`` is "circle" (radius ``size[0]``, turning positively about NED down,
+    i.e. clockwise seen from above) or "figure8" (a Gerono lemniscate ``size[0]``
+    long in x, ``size[1]`` wide in y, crossing itself at ``start``).
+    The curve passes through ``start`` at phase 0. Yaw follows the tangent when
+    ``yaw_mode`` is "tangent" (circle only: heading theta + 90 deg), else stays at ``yaw``.
+    """
+
+    shape: str
+    start: np.ndarray
+    size: tuple
+    period: float
+    duration: float
+    ramp: float = 2.0
+    yaw: float = 0.0
+    yaw_mode: str = "fixed"
+    phase: str = "mission"
+
+    def _phase(self, t):
+        """theta and four derivatives; the rate ramps 0 -> 2 pi/period -> 0 over ``ramp`` s."""
+        w = 2.0 * math.pi / self.period
+        T, r = self.duration, self.ramp
+        up = _smoothstep(t / r, 1.0 / r)
+        down = _smoothstep((t - (T - r)) / r, 1.0 / r)
+        h = up - down                       # rate profile and its derivatives, shape (5, n)
+        # theta = w * integral of h: closed form of the integral of a minimum-jerk step.
+        def integral(tau, length):
+            tc = np.clip(tau, 0.0, 1.0)
+            inner = length * (2.5 * tc**4 - 3.0 * tc**5 + tc**6)
+            return inner + length * np.maximum(tau - 1.0, 0.0)
+        theta = w * (integral(t / r, r) - integral((t - (T - r)) / r, r))
+        out = np.empty((DERIVS, t.size))
+        out[0] = theta
+        out[1:] = w * h[:4]
+        return out
+
+    def _curve(self, theta):
+        """Curve point relative to the phase-0 point, and derivatives d^k/dtheta^k, shape (5, 3, n)."""
+        c = np.zeros((DERIVS, 3, theta.size))
+        if self.shape == "circle":
+            rad = self.size[0]
+            for k in range(DERIVS):
+                c[k, 0] = rad * np.cos(theta + k * math.pi / 2)
+                c[k, 1] = rad * np.sin(theta + k * math.pi / 2)
+            c[0, 0] -= rad
+        elif self.shape == "figure8":
+            ax, ay = self.size[0] / 2.0, self.size[1] / 2.0
+            for k in range(DERIVS):
+                c[k, 0] = ax * np.sin(theta + k * math.pi / 2)
+                c[k, 1] = ay * (2.0 ** k) * np.sin(2 * theta + k * math.pi / 2)
+        else:
+            raise ValueError(f"unknown curve shape {self.shape!r}")
+        return c
+
+    def evaluate(self, t):
+        th = self._phase(t)
+        f = self._curve(th[0])
+        d1, d2, d3, d4 = th[1], th[2], th[3], th[4]
+        p = np.empty((DERIVS, 3, t.size))
+        p[0] = f[0] + np.asarray(self.start, float)[:, None]
+        p[1] = f[1] * d1
+        p[2] = f[2] * d1**2 + f[1] * d2
+        p[3] = f[3] * d1**3 + 3 * f[2] * d1 * d2 + f[1] * d3
+        p[4] = f[4] * d1**4 + 6 * f[3] * d1**2 * d2 + f[2] * (3 * d2**2 + 4 * d1 * d3) + f[1] * d4
+        y = np.zeros((3, t.size))
+        if self.yaw_mode == "tangent" and self.shape == "circle":
+            y[0] = th[0] + math.pi / 2
+            y[1] = d1
+            y[2] = d2
+        else:
+            y[0] = self.yaw
+        return p, y
+
+
+def wrap_angle(a):
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+class Trajectory:
+    """Segments flown one after the other; after the last one the final point is held."""
+
+    def __init__(self, segments: list[Segment]):
+        if not segments:
+            raise ValueError("a trajectory needs at least one segment")
+        self.segments = list(segments)
+        self.starts = np.cumsum([0.0] + [s.duration for s in self.segments[:-1]])
+        self.duration = float(self.starts[-1] + self.segments[-1].duration)
+
+    def segment_index(self, t: float) -> int:
+        return int(np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.segments) - 1))
+
+    def phase_at(self, t: float) -> str:
+        return self.segments[self.segment_index(t)].phase
+
+    def sample_many(self, times) -> tuple[np.ndarray, np.ndarray]:
+        """(pos derivs (n, 5, 3), yaw derivs (n, 3)) at absolute times [s]."""
+        times = np.atleast_1d(np.asarray(times, dtype=float))
+        pos = np.zeros((times.size, DERIVS, 3))
+        yaw = np.zeros((times.size, 3))
+        idx = np.clip(np.searchsorted(self.starts, times, side="right") - 1, 0, len(self.segments) - 1)
+        for i, seg in enumerate(self.segments):
+            mask = idx == i
+            if not mask.any():
+                continue
+            local = np.clip(times[mask] - self.starts[i], 0.0, seg.duration)
+            p, y = seg.evaluate(local)
+            after = times[mask] - self.starts[i] > seg.duration
+            p[1:, :, after] = 0.0
+            y[1:, after] = 0.0
+            pos[mask] = np.transpose(p, (2, 0, 1))
+            yaw[mask] = y.T
+        return pos, yaw
+
+    def sample(self, t: float) -> Reference:
+        pos, yaw = self.sample_many(np.array([t]))
+        p = pos[0]
+        return Reference(p[0], p[1], p[2], p[3], p[4], float(yaw[0, 0]), float(yaw[0, 1]), float(yaw[0, 2]))
+
+    def translated(self, offset) -> "Trajectory":
+        """The same trajectory moved by ``offset`` [m] in NED."""
+        offset = np.asarray(offset, dtype=float)
+        return Trajectory([_Translated(s, offset) for s in self.segments])
+
+
+@dataclass
+class _Translated(Segment):
+    inner: Segment
+    offset: np.ndarray
+
+    def __post_init__(self):
+        self.duration = self.inner.duration
+        self.phase = self.inner.phase
+
+    def evaluate(self, t):
+        p, y = self.inner.evaluate(t)
+        p = p.copy()
+        p[0] += self.offset[:, None]
+        return p, y
