@@ -1,0 +1,163 @@
+"""MAVLink transport of the companion: the only place that encodes MAVLink here.
+
+``MavLink`` wraps a pymavlink connection (any connection string: udp/udpin/udpout,
+tcp, serial with baud), always speaks MAVLink 2 with the common dialect, drops
+packets it cannot decode, and hands every message sent and received, plus
+log-only messages (controller signals, operator lines), to a tlog writer hook.
+One ``send_*``/``log_*`` function per message.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import time
+from typing import Callable, Iterator
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+mavutil.set_dialect("common")
+mavlink = mavutil.mavlink
+
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_COMP_ID_AUTOPILOT1 = 1
+ATTITUDE_IGNORE = 128
+IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+
+TlogHook = Callable[[int, bytes], None]
+
+
+class LinkError(RuntimeError):
+    """The connection string cannot be opened."""
+
+
+class MavLink:
+    """A MAVLink 2 connection with a tlog hook and counters of dropped packets."""
+
+    def __init__(self, url: str, source_system: int = 1, source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+                 baud: int = 57600, tlog: TlogHook | None = None):
+        try:
+            self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=source_system,
+                                                   source_component=source_component, robust_parsing=True,
+                                                   dialect="common")
+        except Exception as exc:  # pymavlink raises many kinds for a bad device or address
+            raise LinkError(f"cannot open {url!r}: {exc}") from None
+        self.url = url
+        self.mav = self.conn.mav
+        self.mav.robust_parsing = True
+        self._log_encoder = mavlink.MAVLink(None, source_system, source_component)
+        self.tlog = tlog
+        self.bad_packets = 0
+        self.received = 0
+        self.sent = 0
+        self.target_system = 1
+        self.target_component = MAV_COMP_ID_AUTOPILOT1
+        self.mav.set_send_callback(self._on_send)
+
+    # -- identity ---------------------------------------------------------------------------
+    def set_source(self, system: int, component: int) -> None:
+        """Our own sysid/compid (e.g. the vehicle's system id and 191)."""
+        self.mav.srcSystem = system
+        self.mav.srcComponent = component
+        self._log_encoder.srcSystem = system
+        self._log_encoder.srcComponent = component
+
+    def set_target(self, system: int, component: int) -> None:
+        self.target_system = system
+        self.target_component = component
+
+    @property
+    def source(self) -> tuple[int, int]:
+        return self.mav.srcSystem, self.mav.srcComponent
+
+    # -- receive ----------------------------------------------------------------------------
+    def fileno(self) -> int | None:
+        fd = getattr(self.conn, "fd", None)
+        if fd is None and hasattr(self.conn, "port") and hasattr(self.conn.port, "fileno"):
+            fd = self.conn.port.fileno()
+        return fd
+
+    def wait(self, timeout: float) -> None:
+        """Block up to ``timeout`` [s] until data may be readable."""
+        fd = self.fileno()
+        if fd is None:
+            time.sleep(min(timeout, 0.001))
+            return
+        try:
+            select.select([fd], [], [], max(timeout, 0.0))
+        except (OSError, ValueError):
+            time.sleep(min(timeout, 0.001))
+
+    def receive(self) -> Iterator:
+        """Every message waiting now; undecodable packets are counted and dropped."""
+        while True:
+            try:
+                msg = self.conn.recv_msg()
+            except Exception:  # a corrupt packet or a transient socket error
+                self.bad_packets += 1
+                continue
+            if msg is None:
+                return
+            if msg.get_type() == "BAD_DATA":
+                self.bad_packets += 1
+                continue
+            self.received += 1
+            if self.tlog is not None:
+                self.tlog(time.time_ns() // 1000 & ~3, msg.get_msgbuf())
+            yield msg
+
+    def _on_send(self, msg) -> None:
+        self.sent += 1
+        if self.tlog is not None:
+            self.tlog(time.time_ns() // 1000 | 1, msg.get_msgbuf())
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except Exception:
+            pass
+
+    # -- send -------------------------------------------------------------------------------
+    def send_heartbeat(self) -> None:
+        """HEARTBEAT as an onboard controller (type 18, autopilot INVALID, active)."""
+        self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                0, 0, mavlink.MAV_STATE_ACTIVE)
+
+    def send_body_rates(self, time_boot_ms: int, roll_rate: float, pitch_rate: float, yaw_rate: float,
+                        thrust: float) -> None:
+        """SET_ATTITUDE_TARGET, type_mask 128: body rates [rad/s, FRD] and normalised thrust [0, 1]."""
+        self.mav.set_attitude_target_send(time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component,
+                                          ATTITUDE_IGNORE, IDENTITY_QUATERNION, roll_rate, pitch_rate,
+                                          yaw_rate, thrust)
+
+    def send_command_long(self, command: int, params: tuple, confirmation: int = 0) -> None:
+        """COMMAND_LONG to the autopilot; ``params`` are up to seven floats."""
+        p = tuple(float(v) for v in params) + (0.0,) * (7 - len(params))
+        self.mav.command_long_send(self.target_system, self.target_component, command, confirmation, *p)
+
+    def send_command_ack(self, command: int, result: int, target_system: int, target_component: int) -> None:
+        self.mav.command_ack_send(command, result, 0, 0, target_system, target_component)
+
+    def send_timesync(self, tc1: int, ts1: int) -> None:
+        """TIMESYNC: a request (tc1 = 0, ts1 = our ns) or a reply (tc1 = our ns, ts1 echoed)."""
+        self.mav.timesync_send(tc1, ts1)
+
+    # -- log-only messages (written to the tlog, never transmitted) --------------------------
+    def _log(self, msg) -> None:
+        if self.tlog is not None:
+            msg.pack(self._log_encoder)
+            self.tlog(time.time_ns() // 1000 | 1, msg.get_msgbuf())
+
+    def log_debug_float_array(self, time_usec: int, name: str, array_id: int, data) -> None:
+        """DEBUG_FLOAT_ARRAY (58 floats) into the log only."""
+        self._log(mavlink.MAVLink_debug_float_array_message(time_usec, name.encode()[:10], array_id, data))
+
+    def log_named_value_float(self, time_boot_ms: int, name: str, value: float) -> None:
+        self._log(mavlink.MAVLink_named_value_float_message(time_boot_ms & 0xFFFFFFFF, name.encode()[:10], value))
+
+    def log_statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        """STATUSTEXT into the log only (operator lines), 50-character chunks."""
+        raw = text.encode("utf-8", "replace")
+        for i in range(0, max(len(raw), 1), 50):
+            self._log(mavlink.MAVLink_statustext_message(severity, raw[i:i + 50]))

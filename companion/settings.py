@@ -1,0 +1,128 @@
+"""The companion's configuration: ``config/companion.toml`` plus the controller gains.
+
+One file (the default or ``--config FILE``) holds the companion tables below; an
+optional ``[msmc]`` table in it overrides single keys of ``config/controller.toml``'s
+``[msmc]`` for the MAVLink path. ``derivative_source`` is always "thrust_vector"
+there (the attitude source differentiates a measured, delayed attitude).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion import config
+from companion.config import ConfigError, param
+from companion.msmc import MsmcConfig
+from companion.thrust_model import ThrustModel
+
+DEFAULT_PATH = config.CONFIG_DIR / "companion.toml"
+CONTROLLER_PATH = config.CONFIG_DIR / "controller.toml"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Setpoint limits and the attitude abort threshold."""
+
+    rate_max_deg_s: tuple[float, ...] = param((220.0, 220.0, 200.0), 1.0, 2000.0, length=3,
+                                              doc="|omega_c| per FRD axis, deg/s (MC_*RATE_MAX)")
+    thrust_min: float = param(0.0, 0.0, 0.5, doc="lowest normalised thrust in flight")
+    thrust_max: float = param(0.95, 0.1, 1.0, doc="highest normalised thrust")
+    tilt_abort_deg: float = param(60.0, 5.0, 90.0, doc="measured tilt that aborts the flight, deg")
+
+    def validate(self, where: str) -> None:
+        if self.thrust_min >= self.thrust_max:
+            raise ConfigError(f"{where}.thrust_min: must be below thrust_max={self.thrust_max:g}, "
+                              f"got {self.thrust_min:g}")
+
+
+@dataclass(frozen=True)
+class Geofence:
+    """A box in NED metres relative to the take-off point; crossing it lands the vehicle."""
+
+    enabled: bool = param(True)
+    min: tuple[float, ...] = param((-30.0, -30.0, -30.0), -1e4, 1e4, length=3, doc="NED m")
+    max: tuple[float, ...] = param((30.0, 30.0, 2.0), -1e4, 1e4, length=3, doc="NED m")
+    action: str = param("land", choices=("land", "px4_land"),
+                        doc="land = controlled landing here; px4_land = PX4 AUTO.LAND")
+
+    def validate(self, where: str) -> None:
+        for i, axis in enumerate("xyz"):
+            if not self.min[i] < 0.0 < self.max[i]:
+                raise ConfigError(f"{where}.min/max: the box must contain the take-off point on {axis} "
+                                  f"(min < 0 < max), got [{self.min[i]:g}, {self.max[i]:g}]")
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """Which telemetry to request, when it is stale and what is plausible."""
+
+    source: str = param("auto", choices=("auto", "odometry", "attitude_position"),
+                        doc="auto = ODOMETRY, or ATTITUDE_QUATERNION + LOCAL_POSITION_NED if none arrives")
+    stale_timeout: float = param(0.3, 0.02, 5.0, doc="no fresh state for this long stops control, s")
+    max_position: float = param(10000.0, 1.0, 1e6, doc="largest plausible |position|, m")
+    max_speed: float = param(50.0, 1.0, 1000.0, doc="largest plausible |velocity|, m/s")
+    max_rate: float = param(40.0, 1.0, 1000.0, doc="largest plausible |body rate|, rad/s")
+
+
+@dataclass(frozen=True)
+class Link:
+    """Connection and command handling."""
+
+    heartbeat_timeout: float = param(10.0, 0.5, 600.0, doc="wait for the autopilot's heartbeat, s")
+    heartbeat_lost: float = param(3.0, 0.5, 60.0, doc="autopilot heartbeat silence treated as link loss, s")
+    command_timeout: float = param(0.5, 0.05, 10.0, doc="wait for a COMMAND_ACK before resending, s")
+    command_retries: int = param(3, 0, 20)
+    timesync_period: float = param(1.0, 0.1, 60.0, doc="TIMESYNC request period, s")
+
+
+@dataclass(frozen=True)
+class Flight:
+    """The flight sequence."""
+
+    state_timeout: float = param(10.0, 0.5, 600.0, doc="wait for a valid state, s")
+    stream_before: float = param(1.0, 0.0, 10.0, doc="setpoints streamed before OFFBOARD, s of autopilot time")
+    mode_timeout: float = param(1.5, 0.2, 30.0, doc="wait for the heartbeat to show a requested mode, s")
+    arm_timeout: float = param(15.0, 0.5, 120.0, doc="keep trying to arm this long, s")
+    land_speed: float = param(0.8, 0.1, 5.0, doc="descent speed of appended and emergency landings, m/s")
+    low_altitude: float = param(1.0, 0.0, 100.0, doc="below this height a stale link commands Land, not Hold, m")
+    touchdown_height: float = param(0.15, 0.01, 2.0, doc="height above the take-off point counted as on the ground, m")
+    touchdown_speed: float = param(0.3, 0.01, 5.0, doc="speed below which the vehicle counts as at rest, m/s")
+    thrust_cut: float = param(0.5, 0.0, 5.0, doc="thrust ramp-down after touch-down, s of autopilot time")
+    disarm_timeout: float = param(5.0, 0.5, 60.0, doc="wait for the heartbeat to show disarmed, s")
+    abort_timeout: float = param(60.0, 1.0, 600.0, doc="wait for a PX4 landing after an abort, s")
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    """Everything in config/companion.toml except [msmc]."""
+
+    thrust_model: ThrustModel = field(default_factory=ThrustModel)
+    limits: Limits = field(default_factory=Limits)
+    geofence: Geofence = field(default_factory=Geofence)
+    telemetry: Telemetry = field(default_factory=Telemetry)
+    link: Link = field(default_factory=Link)
+    flight: Flight = field(default_factory=Flight)
+
+
+def load_settings(path: str | Path | None = None,
+                  controller_path: str | Path = CONTROLLER_PATH) -> tuple[CompanionConfig, MsmcConfig]:
+    """(companion config, MSMC gains) from ``path`` (default config/companion.toml)."""
+    path = Path(path) if path is not None else DEFAULT_PATH
+    table = config.read_toml(path)
+    overlay = table.pop("msmc", {})
+    if not isinstance(overlay, dict):
+        raise ConfigError(f"{path}: msmc: expected a table, got {overlay!r}")
+    companion = config.from_table(CompanionConfig, table, f"{path}:")
+    base = config.read_toml(controller_path).get("msmc", {})
+    if overlay.get("derivative_source", "thrust_vector") != "thrust_vector":
+        raise ConfigError(f"{path}: msmc.derivative_source: must be 'thrust_vector' on the MAVLink path, "
+                          f"got {overlay['derivative_source']!r}")
+    merged = {**base, **overlay, "derivative_source": "thrust_vector"}
+    where = f"{path}: msmc" if overlay else f"{controller_path}: msmc"
+    unknown = sorted(set(overlay) - {f.name for f in dataclasses.fields(MsmcConfig)})
+    if unknown:
+        raise ConfigError(f"{path}: msmc: unknown key '{unknown[0]}'")
+    gains = config.from_table(MsmcConfig, merged, where)
+    return companion, gains
