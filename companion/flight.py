@@ -1,0 +1,379 @@
+"""The flight sequence and safety supervisor: a pure state machine without sockets.
+
+Inputs: the autopilot status (heartbeat), fresh telemetry (autopilot time [s] and
+``VehicleState``), command results, the wall clock ``now`` [s] and interrupts.
+Outputs: ``Action`` lists (events to print, PX4 commands to send, the end of the
+flight with an exit code), ``streaming`` (whether the control loop may send
+setpoints), ``setpoint_kind`` and ``reference(t)``.
+
+Phases: waiting -> ready -> streaming -> offboard_requested -> arming -> takeoff ->
+mission -> landing -> landed (thrust cut) -> disarming -> done; aborts go to
+``aborting`` (PX4 asked for Hold/Land, no more setpoints) or straight to done.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.mission import Mission
+from companion.mrp import mrp_to_dcm
+from companion.settings import CompanionConfig
+from companion.state import Reference, VehicleState
+from companion.system import LANDED_STATE_ON_GROUND, AutopilotStatus
+from companion.trajectory import Hold, Line, Trajectory
+
+PHASES = ("waiting", "ready", "streaming", "offboard_requested", "arming", "takeoff", "mission", "landing",
+          "landed", "disarming", "aborting", "done")
+PHASE_CODES = {name: i for i, name in enumerate(PHASES)}
+FLYING = ("takeoff", "mission", "landing")
+ARMED_PHASES = FLYING + ("landed", "disarming")
+STREAMING_PHASES = ("streaming", "offboard_requested", "arming") + ARMED_PHASES
+SETTLE_ON_GROUND = 2.0
+
+
+@dataclass(frozen=True)
+class Action:
+    """``kind``: "event" (a phase line), "say" (an operator line), "command" (hold, land,
+    offboard, arm, disarm) or "finish" (``value`` = exit code)."""
+
+    kind: str
+    value: object
+
+
+def landing_segments(start, ground_z: float, yaw: float, speed: float) -> list:
+    """Rest-to-rest descent from ``start`` to ``ground_z`` peaking at ``speed`` [m/s], then a settle."""
+    start = np.asarray(start, dtype=float)
+    bottom = np.array([start[0], start[1], ground_z])
+    height = max(ground_z - start[2], 0.0)
+    duration = max(1.875 * height / speed, 2.0)
+    return [Line(start, bottom, duration, yaw, None, 5, phase="landing"),
+            Hold(bottom, SETTLE_ON_GROUND, yaw, phase="landed")]
+
+
+def mission_trajectory(mission: Mission, land_speed: float) -> Trajectory:
+    """The mission's trajectory, with a landing appended if it does not end on the ground."""
+    if mission.ends_on_ground():
+        return mission.trajectory
+    traj = mission.trajectory
+    end = traj.sample(traj.duration)
+    return Trajectory(list(traj.segments) + landing_segments(end.position, mission.ground_height, end.yaw,
+                                                             land_speed))
+
+
+class FlightSequence:
+    """Flight sequence and supervisor for one mission (see the module docstring)."""
+
+    def __init__(self, mission: Mission, cfg: CompanionConfig, status: AutopilotStatus):
+        self.mission = mission
+        self.cfg = cfg
+        self.status = status
+        self.phase = "waiting"
+        self.streaming = False
+        self.exit_code: int | None = None
+        self.result_code = 0
+        self.reason = ""
+        self.trajectory = mission_trajectory(mission, cfg.flight.land_speed)
+        self.home: np.ndarray | None = None
+        self.ground_z = 0.0
+        self.t0: float | None = None
+        self.t_last = -math.inf
+        self.state: VehicleState | None = None
+        self.last_state_wall: float | None = None
+        self.last_reference: Reference | None = None
+        self.interrupts = 0
+        self._phase_start_t = 0.0
+        self._stream_start_t: float | None = None
+        self._command_wall = 0.0
+        self._first_command_wall = 0.0
+        self._attempts = 0
+        self._abort_mode: str | None = None
+        self._abort_wait_disarm = False
+        self._abort_deadline = math.inf
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _set_phase(self, phase: str, actions: list, event: str | None = None) -> None:
+        self.phase = phase
+        self._phase_start_t = self.t_last
+        if event:
+            actions.append(Action("event", event))
+
+    def _finish(self, code: int, reason: str, actions: list) -> list:
+        self.streaming = False
+        if self.exit_code is None:
+            self.exit_code = code
+            self.reason = reason
+            self.phase = "done"
+            actions.append(Action("finish", code))
+        return actions
+
+    def _command(self, name: str, now: float, actions: list, first: bool = True) -> None:
+        self._command_wall = now
+        if first:
+            self._first_command_wall = now
+            self._attempts = 0
+        self._attempts += 1
+        actions.append(Action("command", name))
+
+    def height(self) -> float:
+        """Height of the vehicle above the take-off point [m] (0 before take-off)."""
+        if self.state is None or self.home is None:
+            return 0.0
+        return float(self.ground_z - self.state.position[2])
+
+    def mission_time(self, t: float) -> float:
+        return 0.0 if self.t0 is None else t - self.t0
+
+    @property
+    def setpoint_kind(self) -> str:
+        """"idle" (zero rates and thrust), "control" (the controller) or "cut" (thrust ramp to 0)."""
+        if self.phase in FLYING:
+            return "control"
+        if self.phase == "landed":
+            return "cut"
+        return "idle"
+
+    def cut_fraction(self, t: float) -> float:
+        """Share of the touch-down thrust still commanded during the cut [0, 1]."""
+        span = self.cfg.flight.thrust_cut
+        return 0.0 if span <= 0 else min(max(1.0 - (t - self._phase_start_t) / span, 0.0), 1.0)
+
+    def reference(self, t: float) -> Reference:
+        """The anchored reference at autopilot time t [s]."""
+        ref = self.trajectory.sample(self.mission_time(t))
+        self.last_reference = ref
+        return ref
+
+    # -- operator ----------------------------------------------------------------------------
+    def start(self, now: float) -> list:
+        """The operator confirmed (or --yes): stream setpoints, then switch and arm."""
+        actions: list = []
+        if self.phase != "ready":
+            return actions
+        self.streaming = True
+        self._stream_start_t = self.t_last
+        self._set_phase("streaming", actions, "streaming")
+        return actions
+
+    def interrupt(self, now: float) -> list:
+        """SIGINT/SIGTERM: first = land under control and disarm; second = PX4 Land and exit."""
+        actions: list = []
+        self.interrupts += 1
+        self.result_code = 1
+        if self.exit_code is not None:
+            return actions
+        if self.interrupts >= 2:
+            actions.append(Action("say", "second interrupt: commanding PX4 Land and exiting"))
+            if self.status.armed:
+                actions.append(Action("command", "land"))
+            return self._finish(1, "interrupted twice", actions)
+        if self.phase in ("takeoff", "mission"):
+            actions.append(Action("say", "interrupt: landing under control here (interrupt again for PX4 Land)"))
+            self._controlled_landing(actions)
+        elif self.phase in ("landing", "landed", "disarming"):
+            actions.append(Action("say", "interrupt: already landing; will disarm and exit"))
+        elif self.phase == "aborting":
+            return self._finish(1, "interrupted while aborting", actions)
+        else:
+            if self.status.armed:
+                actions.append(Action("command", "disarm"))
+            actions.append(Action("say", "interrupt before take-off: stopping"))
+            return self._finish(1, "interrupted before take-off", actions)
+        return actions
+
+    def _controlled_landing(self, actions: list) -> None:
+        yaw = self.last_reference.yaw if self.last_reference is not None else 0.0
+        self.trajectory = Trajectory(landing_segments(self.state.position, self.ground_z, yaw,
+                                                      self.cfg.flight.land_speed))
+        self.t0 = self.t_last
+        if self.phase != "landing":
+            self._set_phase("landing", actions, "landing")
+
+    def _abort_to_px4(self, mode: str, why: str, now: float, actions: list, wait_disarm: bool = False) -> list:
+        """Stop setpoints at once and hand the vehicle to PX4 ``mode`` (HOLD or LAND)."""
+        self.streaming = False
+        self.result_code = 1
+        self.reason = why
+        actions.append(Action("say", f"{why}: stopped control, commanding PX4 {mode}"))
+        self._abort_mode = mode
+        self._abort_wait_disarm = wait_disarm
+        self._abort_deadline = now + (self.cfg.flight.abort_timeout if wait_disarm
+                                      else 3 * self.cfg.flight.mode_timeout)
+        self.phase = "aborting"
+        self._command(mode.lower(), now, actions)
+        return actions
+
+    # -- inputs ----------------------------------------------------------------------------
+    def on_heartbeat(self, now: float) -> list:
+        """Call after every autopilot heartbeat (``status`` already updated)."""
+        actions: list = []
+        st = self.status
+        if self.exit_code is not None:
+            return actions
+        if self.phase == "offboard_requested" and st.in_offboard:
+            self._set_phase("arming", actions, "offboard")
+            self._command("arm", now, actions)
+            return actions
+        if self.phase in ("arming",) + ARMED_PHASES and not st.in_offboard:
+            actions.append(Action("say", f"vehicle left OFFBOARD (now {st.mode}): operator or failsafe "
+                                         "override, yielding control"))
+            return self._finish(1, f"override: mode changed to {st.mode}", actions)
+        if self.phase == "arming" and st.armed:
+            self._start_flight(actions)
+            return actions
+        if self.phase in FLYING and not st.armed:
+            actions.append(Action("say", "the vehicle disarmed in flight"))
+            return self._finish(1, "disarmed by the vehicle", actions)
+        if self.phase in ("landed", "disarming") and not st.armed:
+            actions.append(Action("event", "disarmed"))
+            return self._finish(self.result_code, self.reason or "mission completed", actions)
+        if self.phase == "aborting":
+            reached = st.is_mode(self._abort_mode)
+            if self._abort_wait_disarm:
+                if not st.armed:
+                    actions.append(Action("event", "disarmed"))
+                    return self._finish(1, self.reason, actions)
+            elif reached:
+                actions.append(Action("say", f"PX4 is in {st.mode}"))
+                return self._finish(1, self.reason, actions)
+        return actions
+
+    def _start_flight(self, actions: list) -> None:
+        self.home = self.state.position.copy()
+        self.ground_z = float(self.home[2])
+        offset = self.home - np.asarray(self.mission.start, dtype=float)
+        offset[2] = self.home[2] - self.mission.ground_height
+        self.trajectory = self.trajectory.translated(offset)
+        self.t0 = self.t_last
+        actions.append(Action("event", "armed"))
+        self._set_phase(self.trajectory.phase_at(0.0), actions, self.trajectory.phase_at(0.0))
+
+    def on_command_result(self, name: str, result: int | None, now: float) -> list:
+        """A final COMMAND_ACK result (None = none after every retry); modes are confirmed from heartbeats."""
+        actions: list = []
+        if result not in (0, None):
+            actions.append(Action("say", f"PX4 answered {name} with result {result}"))
+        return actions
+
+    def on_state(self, t: float, state: VehicleState, now: float) -> list:
+        """Fresh, validated telemetry at autopilot time t [s]."""
+        actions: list = []
+        self.t_last = t
+        self.state = state
+        self.last_state_wall = now
+        if self.exit_code is not None:
+            return actions
+        if self.phase == "waiting":
+            self._set_phase("ready", actions)
+        elif self.phase == "streaming":
+            if t - self._stream_start_t >= self.cfg.flight.stream_before:
+                self.phase = "offboard_requested"
+                self._command("offboard", now, actions)
+        elif self.phase in FLYING:
+            self._supervise(t, state, now, actions)
+        elif self.phase == "landed":
+            if t - self._phase_start_t >= self.cfg.flight.thrust_cut:
+                self.phase = "disarming"
+                self._command("disarm", now, actions)
+        return actions
+
+    def _supervise(self, t: float, state: VehicleState, now: float, actions: list) -> None:
+        cfg = self.cfg
+        fence = cfg.geofence
+        rel = state.position - self.home
+        if fence.enabled and self.phase != "landing" and (np.any(rel < fence.min) or np.any(rel > fence.max)):
+            why = f"geofence crossed at {np.array2string(rel, precision=1)} m from home"
+            if fence.action == "px4_land":
+                self._abort_to_px4("LAND", why, now, actions, wait_disarm=True)
+                return
+            actions.append(Action("say", f"{why}: landing under control"))
+            self.result_code = 1
+            self.reason = "geofence"
+            self._controlled_landing(actions)
+            return
+        tilt = math.degrees(math.acos(min(1.0, max(-1.0, float(mrp_to_dcm(state.sigma)[2, 2])))))
+        if tilt > cfg.limits.tilt_abort_deg:
+            self._abort_to_px4("LAND", f"tilt {tilt:.0f} deg above the limit {cfg.limits.tilt_abort_deg:g}",
+                               now, actions, wait_disarm=True)
+            return
+        tm = self.mission_time(t)
+        ref_phase = self.trajectory.phase_at(tm)
+        if ref_phase in FLYING and ref_phase != self.phase:
+            self._set_phase(ref_phase, actions, ref_phase)
+        if self.phase == "landing" and (ref_phase == "landed" or tm >= self.trajectory.duration):
+            speed = float(np.sqrt(state.velocity @ state.velocity))
+            on_ground = (self.height() <= cfg.flight.touchdown_height and speed <= cfg.flight.touchdown_speed)
+            if on_ground or self.status.landed_state == LANDED_STATE_ON_GROUND:
+                self._set_phase("landed", actions, "landed")
+            elif tm > self.trajectory.duration + 10.0:
+                self._abort_to_px4("LAND", "touch-down not detected", now, actions, wait_disarm=True)
+
+    def tick(self, now: float) -> list:
+        """Wall-clock supervision: stale telemetry, lost heartbeat, command timeouts."""
+        actions: list = []
+        if self.exit_code is not None:
+            return actions
+        fl, st = self.cfg.flight, self.status
+        if self.phase in STREAMING_PHASES:
+            age = now - self.last_state_wall if self.last_state_wall is not None else math.inf
+            hb_age = now - st.last_heartbeat if st.last_heartbeat is not None else math.inf
+            why = None
+            if age > self.cfg.telemetry.stale_timeout:
+                why = f"no fresh telemetry for {age:.2f} s (limit {self.cfg.telemetry.stale_timeout:g} s)"
+            elif hb_age > self.cfg.link.heartbeat_lost:
+                why = f"no autopilot heartbeat for {hb_age:.1f} s"
+            if why is not None:
+                if not st.armed:
+                    actions.append(Action("say", f"{why}: stopped control (vehicle disarmed)"))
+                    self.result_code = 1
+                    return self._finish(1, why, actions)
+                mode = "HOLD" if self.height() > fl.low_altitude else "LAND"
+                return self._abort_to_px4(mode, why, now, actions)
+        if self.phase == "waiting" and self.last_state_wall is None:
+            return actions
+        if now - self._command_wall < fl.mode_timeout:
+            return actions
+        if self.phase == "offboard_requested":
+            if self._attempts >= 3:
+                actions.append(Action("say", "PX4 did not switch to OFFBOARD"))
+                return self._finish(1, "OFFBOARD refused", actions)
+            self._command("offboard", now, actions, first=False)
+        elif self.phase == "arming":
+            if now - self._first_command_wall > fl.arm_timeout:
+                actions.append(Action("say", f"PX4 did not arm within {fl.arm_timeout:g} s"))
+                return self._finish(1, "arming refused", actions)
+            self._command("arm", now, actions, first=False)
+        elif self.phase == "disarming":
+            if now - self._first_command_wall > fl.disarm_timeout:
+                actions.append(Action("say", "PX4 did not disarm; it will disarm itself on the ground"))
+                return self._finish(1, "disarm not confirmed", actions)
+            self._command("disarm", now, actions, first=False)
+        elif self.phase == "aborting":
+            if now > self._abort_deadline:
+                actions.append(Action("say", f"PX4 did not confirm {self._abort_mode}; exiting"))
+                return self._finish(1, self.reason, actions)
+            if not st.is_mode(self._abort_mode):
+                self._command(self._abort_mode.lower(), now, actions, first=False)
+        return actions
+
+
+@dataclass
+class ErrorStats:
+    """RMS and maximum of the position error norm [m], per phase."""
+
+    def __post_init__(self):
+        self.sums: dict[str, list] = {}
+
+    def add(self, phase: str, error: float) -> None:
+        acc = self.sums.setdefault(phase, [0, 0.0, 0.0])
+        acc[0] += 1
+        acc[1] += error * error
+        acc[2] = max(acc[2], error)
+
+    def table(self) -> list[tuple[str, int, float, float]]:
+        """(phase, samples, rms, max) in flight order."""
+        order = {p: i for i, p in enumerate(PHASES)}
+        return [(p, n, math.sqrt(s / n), m) for p, (n, s, m) in
+                sorted(self.sums.items(), key=lambda kv: order.get(kv[0], 99))]

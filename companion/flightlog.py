@@ -1,0 +1,101 @@
+"""The flight log: a standard MAVLink telemetry log (.tlog) with the controller's signals.
+
+Each record is an 8-byte big-endian unix time [us] followed by one raw MAVLink
+packet (what pymavlink, mavlogdump.py, MAVExplorer and QGroundControl read). The
+low bit of the timestamp is 1 for messages we sent or logged, 0 for received ones.
+Writes go to a buffer that ``maybe_flush`` empties at least once a second.
+
+Controller signals: one DEBUG_FLOAT_ARRAY per control step, name "MSMC",
+array_id 1, time_usec = the autopilot's timestamp of the telemetry used [us since
+boot]; ``data`` holds the fields of ``CONTROL_LAYOUT`` in order. Phase changes are
+NAMED_VALUE_FLOAT "phase" with the code of ``companion.flight.PHASE_CODES``;
+operator lines are STATUSTEXT. All of these come from our own system/component.
+"""
+
+from __future__ import annotations
+
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+CONTROL_ARRAY_NAME = "MSMC"
+CONTROL_ARRAY_ID = 1
+DEBUG_ARRAY_SIZE = 58
+
+# (name, width): desired/actual position [m, NED] and velocity [m/s, NED], MRPs (body to NED),
+# sliding variables s1..s4, m_hat [kg], Xi_hat [kg m^2], T_d [N], omega_c [rad/s, FRD, as sent],
+# normalised thrust (as sent), phase code, mission time [s], measured body rate [rad/s],
+# omega_d [rad/s, desired frame], desired yaw [rad], saturation flag, telemetry-to-send latency [ms].
+CONTROL_LAYOUT = (
+    ("pos_d", 3), ("pos", 3), ("vel_d", 3), ("vel", 3), ("sigma", 3), ("sigma_d", 3),
+    ("s1", 3), ("s2", 3), ("s3", 3), ("s4", 3), ("m_hat", 1), ("xi_hat", 3), ("T_d", 1),
+    ("omega_c", 3), ("thrust", 1), ("phase", 1), ("t_mission", 1), ("omega", 3), ("omega_d", 3),
+    ("yaw_d", 1), ("saturated", 1), ("latency_ms", 1),
+)
+CONTROL_INDEX: dict[str, slice] = {}
+_i = 0
+for _name, _n in CONTROL_LAYOUT:
+    CONTROL_INDEX[_name] = slice(_i, _i + _n)
+    _i += _n
+CONTROL_SIZE = _i
+assert CONTROL_SIZE <= DEBUG_ARRAY_SIZE
+
+
+def control_columns() -> list[str]:
+    """Column names of the layout, vectors expanded with _x/_y/_z."""
+    cols = []
+    for name, n in CONTROL_LAYOUT:
+        if n == 1:
+            cols.append(name)
+        else:
+            cols.extend(f"{name}_{axis}" for axis in "xyz")
+    return cols
+
+
+class TlogWriter:
+    """Buffered .tlog writer: ``write(usec, packet)``, ``maybe_flush()`` (>= 1 Hz), ``close()``."""
+
+    def __init__(self, path: str | Path, flush_period: float = 0.5):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = self.path.open("wb", buffering=1 << 16)
+        self._flush_period = flush_period
+        self._last_flush = time.monotonic()
+        self.records = 0
+
+    def write(self, usec: int, packet: bytes) -> None:
+        if self._fh is None:
+            return
+        self._fh.write(usec.to_bytes(8, "big"))
+        self._fh.write(packet)
+        self.records += 1
+
+    def maybe_flush(self, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        if self._fh is not None and now - self._last_flush >= self._flush_period:
+            self._fh.flush()
+            self._last_flush = now
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.flush()
+            self._fh.close()
+            self._fh = None
+
+
+def new_log_path(log_dir: str | Path) -> Path:
+    """LOG_DIR/<UTC timestamp>.tlog, unique within the directory."""
+    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H-%M-%S.%fZ")
+    return Path(log_dir) / f"{stamp}.tlog"
+
+
+class ControlRecord:
+    """A reusable float array in ``CONTROL_LAYOUT`` order (no allocation per step)."""
+
+    def __init__(self):
+        self.data = np.zeros(DEBUG_ARRAY_SIZE)
+
+    def set(self, name: str, value) -> None:
+        self.data[CONTROL_INDEX[name]] = value
