@@ -57,6 +57,34 @@ def cross(a, b):
 
 
 @njit(cache=True)
+def mat_vec(a, v):
+    """a @ v for a 3x3 matrix (compiled code calls BLAS for ``@``, which is slow at this size)."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = a[i, 0] * v[0] + a[i, 1] * v[1] + a[i, 2] * v[2]
+    return out
+
+
+@njit(cache=True)
+def mat_t_vec(a, v):
+    """a.T @ v for a 3x3 matrix."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = a[0, i] * v[0] + a[1, i] * v[1] + a[2, i] * v[2]
+    return out
+
+
+@njit(cache=True)
+def mat_t_mat(a, b):
+    """a.T @ b for 3x3 matrices."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[0, i] * b[0, j] + a[1, i] * b[1, j] + a[2, i] * b[2, j]
+    return out
+
+
+@njit(cache=True)
 def mrp_to_dcm(sigma):
     """Body-to-earth rotation matrix of an MRP.
 
@@ -67,8 +95,19 @@ def mrp_to_dcm(sigma):
     den = (1.0 + s2) * (1.0 + s2)
     a = 4.0 * (1.0 - s2) / den
     b = 8.0 / den
-    s = skew(sigma)
-    return np.eye(3) + a * s + b * (s @ s)
+    x, y, z = sigma[0], sigma[1], sigma[2]
+    r = np.empty((3, 3))
+    # I + a S + b S^2, with S^2 = sigma sigma^T - |sigma|^2 I.
+    r[0, 0] = 1.0 + b * (x * x - s2)
+    r[1, 1] = 1.0 + b * (y * y - s2)
+    r[2, 2] = 1.0 + b * (z * z - s2)
+    r[0, 1] = -a * z + b * x * y
+    r[1, 0] = a * z + b * x * y
+    r[0, 2] = a * y + b * x * z
+    r[2, 0] = -a * y + b * x * z
+    r[1, 2] = -a * x + b * y * z
+    r[2, 1] = a * x + b * y * z
+    return r
 
 
 @njit(cache=True)

@@ -17,8 +17,9 @@ from numba import njit
 
 from companion import config
 from companion.config import ConfigError, param
-from companion.mrp import cross, dcm_to_mrp, mrp_kinematics, mrp_relative, mrp_to_dcm, skew, vee
-from companion.state import Reference, VehicleState
+from companion.mrp import (cross, dcm_to_mrp, mat_t_mat, mat_t_vec, mat_vec, mrp_kinematics, mrp_relative,
+                          mrp_to_dcm, skew, vee)
+from companion.state import Reference, Signals, VehicleState
 
 DERIVATIVE_SOURCES = ("attitude", "thrust_vector")
 
@@ -69,18 +70,19 @@ def load_msmc_config(path: str | Path | None = None) -> MsmcConfig:
 (G_K1, G_K2, G_C, G_ETA1, G_DELTA, G_GAMMA, G_K3, G_K4, G_ETA2, G_PHI, G_GRAVITY,
  G_TILT_COS, G_SOURCE) = range(13)
 
-# Layout of the kernel's signal vector (see Signals).
+# Layout of the kernel's signal vector.
 SIGNAL_NAMES = (
     ("s1", 3), ("s2", 3), ("s3", 3), ("s4", 3), ("sigma_d", 3), ("sigma_tilde", 3),
     ("omega_d", 3), ("omega_d_dot", 3), ("omega_c", 3), ("tau_d", 3), ("thrust_vector", 3),
+    ("thrust", 1), ("m_hat", 1), ("xi_hat", 3),
 )
-SIGNAL_SLICES = {}
+SIGNAL_LAYOUT: dict = {}
 _offset = 0
 for _name, _n in SIGNAL_NAMES:
-    SIGNAL_SLICES[_name] = slice(_offset, _offset + _n)
+    SIGNAL_LAYOUT[_name] = _offset if _n == 1 else slice(_offset, _offset + _n)
     _offset += _n
-SIGNAL_SIZE = _offset + 1  # + T_d
-SIG_THRUST = _offset
+SIGNAL_SIZE = _offset
+SIG_THRUST, SIG_TAU, SIG_OMEGA_C = SIGNAL_LAYOUT["thrust"], SIGNAL_LAYOUT["tau_d"], SIGNAL_LAYOUT["omega_c"]
 
 
 @njit(cache=True)
@@ -132,15 +134,15 @@ def desired_attitude(f, df, ddf, yaw, yaw_rate, yaw_acc):
         rd[i, 0], rd[i, 1], rd[i, 2] = b1[i], b2[i], b3[i]
         drd[i, 0], drd[i, 1], drd[i, 2] = db1[i], db2[i], db3[i]
         ddrd[i, 0], ddrd[i, 1], ddrd[i, 2] = ddb1[i], ddb2[i], ddb3[i]
-    omega_d = vee(rd.T @ drd)
-    omega_d_dot = vee(rd.T @ ddrd)
+    omega_d = vee(mat_t_mat(rd, drd))
+    omega_d_dot = vee(mat_t_mat(rd, ddrd))
     return rd, omega_d, omega_d_dot
 
 
 @njit(cache=True)
 def msmc_kernel(pos, vel, sigma, omega, ref_pos, ref_vel, ref_acc, ref_jerk, ref_snap,
-                yaw, yaw_rate, yaw_acc, m_hat, xi_hat, gains, signals):
-    """One evaluation of the control laws; fills ``signals``, returns (m_hat_dot, xi_hat_dot).
+                yaw, yaw_rate, yaw_acc, m_hat, xi_hat, gains, signals, rates):
+    """One evaluation of the control laws; fills ``signals`` and ``rates`` = [m_hat_dot, xi_hat_dot].
 
     Frames: positions NED, sigma body-to-NED, omega body FRD. Equation numbers
     refer to the paper; corrections are in docs/derivation.md.
@@ -175,7 +177,7 @@ def msmc_kernel(pos, vel, sigma, omega, ref_pos, ref_vel, ref_acc, ref_jerk, ref
     df = m_hat_dot * phi_vec + m_hat * dphi + v_err + k2 * ds2
     if use_attitude:
         dthrust = (f[0] * df[0] + f[1] * df[1] + f[2] * df[2]) / thrust
-        jerk = -(n_body * dthrust + r @ cross(omega, e3) * thrust) / m_hat + n_body * (thrust * m_hat_dot / (m_hat * m_hat))
+        jerk = -(n_body * dthrust + mat_vec(r, cross(omega, e3)) * thrust) / m_hat + n_body * (thrust * m_hat_dot / (m_hat * m_hat))
     else:
         jerk = -df / m_hat + f * (m_hat_dot / (m_hat * m_hat))
     j_err = jerk - ref_jerk
@@ -206,13 +208,14 @@ def msmc_kernel(pos, vel, sigma, omega, ref_pos, ref_vel, ref_acc, ref_jerk, ref
 
     # Attitude loop, eq. (12)-(13): s3 = sigma_tilde, s4 = omega_tilde + k3 s3.
     s3 = mrp_relative(sigma, sigma_d)
-    re = rd.T @ r                      # R(sigma_tilde): body to desired frame (D3)
-    omega_d_body = re.T @ omega_d      # omega_d expressed in the body frame
+    re = mat_t_mat(rd, r)              # R(sigma_tilde): body to desired frame (D3)
+    omega_d_body = mat_t_vec(re, omega_d)  # omega_d expressed in the body frame
     omega_tilde = omega - omega_d_body
     omega_c = omega_d_body - k3 * s3   # the s4 = 0 manifold
     s4 = omega - omega_c
     # Derivative of omega_c: d/dt(Re^T omega_d) - k3 G(s3) omega_tilde (D5, D6).
-    omega_c_dot = re.T @ omega_d_dot - cross(omega_tilde, omega_d_body) - k3 * (mrp_kinematics(s3) @ omega_tilde)
+    omega_c_dot = (mat_t_vec(re, omega_d_dot) - cross(omega_tilde, omega_d_body)
+                   - k3 * mat_vec(mrp_kinematics(s3), omega_tilde))
     j_hat = xi_hat
     switching = np.empty(3)
     for i in range(3):
@@ -225,7 +228,7 @@ def msmc_kernel(pos, vel, sigma, omega, ref_pos, ref_vel, ref_acc, ref_jerk, ref
     regressor = skew(omega) * omega.reshape(1, 3)
     for i in range(3):
         regressor[i, i] += omega_c_dot[i]
-    xi_hat_dot = -(regressor.T @ s4)
+    xi_hat_dot = -mat_t_vec(regressor, s4)
 
     signals[0:3] = s1
     signals[3:6] = s2
@@ -239,7 +242,17 @@ def msmc_kernel(pos, vel, sigma, omega, ref_pos, ref_vel, ref_acc, ref_jerk, ref
     signals[27:30] = tau
     signals[30:33] = f
     signals[33] = thrust
-    return m_hat_dot, xi_hat_dot
+    signals[34] = m_hat
+    signals[35:38] = xi_hat
+    rates[0] = m_hat_dot
+    rates[1:4] = xi_hat_dot
+
+
+@njit(cache=True)
+def integrate_estimates(estimates, rates, dt, lower, upper):
+    """Forward-Euler step of [m_hat, xi_hat] with projection onto [lower, upper], in place."""
+    for i in range(estimates.shape[0]):
+        estimates[i] = min(max(estimates[i] + dt * rates[i], lower[i]), upper[i])
 
 
 @dataclass
@@ -249,7 +262,7 @@ class ControlOutput:
     thrust: float                # T_d [N]
     torque: np.ndarray           # tau_d [N m], body FRD
     omega_c: np.ndarray          # body-rate command [rad/s], body FRD
-    signals: dict                # internal signals by name (see SIGNAL_NAMES, plus m_hat, xi_hat)
+    signals: Signals             # internal signals by name (SIGNAL_NAMES for the MSMC)
     saturated: bool = False      # thrust beyond the configured limit
 
     @property
@@ -272,46 +285,52 @@ class MsmcController:
         self._gains = np.array([c.k1, c.k2, c.c, c.eta1, c.delta, c.gamma, c.k3, c.k4, c.eta2, c.phi,
                                 gravity, np.cos(np.radians(c.tilt_max_deg)),
                                 float(DERIVATIVE_SOURCES.index(c.derivative_source))])
-        self._gamma_inertia = np.array(c.gamma_inertia)
-        self._xi0 = np.array(c.inertia_initial)
+        xi0 = np.array(c.inertia_initial)
+        lo, hi = c.inertia_scale_range
+        self._lower = np.concatenate([[c.mass_range[0]], lo * xi0])
+        self._upper = np.concatenate([[c.mass_range[1]], hi * xi0])
+        self._rate_gains = np.concatenate([[1.0], c.gamma_inertia])
         self._signals = np.zeros(SIGNAL_SIZE)
+        self._rates = np.zeros(4)
+        self._estimates = np.zeros(4)
         self.reset()
+
+    @property
+    def m_hat(self) -> float:
+        return float(self._estimates[0])
+
+    @property
+    def xi_hat(self) -> np.ndarray:
+        return self._estimates[1:].copy()
 
     def reset(self, m_hat: float | None = None, xi_hat=None) -> None:
         """Restart the estimates (default: the configured initial values)."""
         c = self.config
-        self.m_hat = float(np.clip(m_hat if m_hat is not None else c.mass_initial, *c.mass_range))
-        self.xi_hat = np.array(xi_hat if xi_hat is not None else c.inertia_initial, dtype=np.float64)
+        self._estimates[0] = m_hat if m_hat is not None else c.mass_initial
+        self._estimates[1:] = xi_hat if xi_hat is not None else c.inertia_initial
+        self._estimates[:] = np.minimum(np.maximum(self._estimates, self._lower), self._upper)
         self._t_prev: float | None = None
-        self._m_hat_dot = 0.0
-        self._xi_hat_dot = np.zeros(3)
-
-    def _adapt(self, t: float, frozen: bool) -> None:
-        if self._t_prev is not None and not frozen:
-            dt = min(max(t - self._t_prev, 0.0), 0.1)
-            c = self.config
-            self.m_hat = min(max(self.m_hat + dt * self._m_hat_dot, c.mass_range[0]), c.mass_range[1])
-            lo, hi = c.inertia_scale_range
-            self.xi_hat = np.clip(self.xi_hat + dt * self._gamma_inertia * self._xi_hat_dot,
-                                  lo * self._xi0, hi * self._xi0)
-        self._t_prev = t
+        self._rates[:] = 0.0
 
     def step(self, t: float, state: VehicleState, ref: Reference, actuator_saturated: bool = False) -> ControlOutput:
         """Control for time t [s] (any clock, monotonic) from state and reference."""
-        frozen = actuator_saturated and self.config.freeze_adaptation_on_saturation
-        self._adapt(t, frozen)
+        c = self.config
+        if self._t_prev is not None and not (actuator_saturated and c.freeze_adaptation_on_saturation):
+            integrate_estimates(self._estimates, self._rates, min(max(t - self._t_prev, 0.0), 0.1),
+                                self._lower, self._upper)
+        self._t_prev = t
         sig = self._signals
-        self._m_hat_dot, self._xi_hat_dot = msmc_kernel(
-            state.position, state.velocity, state.sigma, state.omega,
-            ref.position, ref.velocity, ref.acceleration, ref.jerk, ref.snap,
-            float(ref.yaw), float(ref.yaw_rate), float(ref.yaw_acceleration),
-            self.m_hat, self.xi_hat, self._gains, sig)
+        est = self._estimates
+        rates = self._rates
+        msmc_kernel(state.position, state.velocity, state.sigma, state.omega,
+                    ref.position, ref.velocity, ref.acceleration, ref.jerk, ref.snap,
+                    float(ref.yaw), float(ref.yaw_rate), float(ref.yaw_acceleration),
+                    est[0], est[1:], self._gains, sig, rates)
         thrust = float(sig[SIG_THRUST])
-        saturated = thrust > self.config.thrust_max
-        if saturated and self.config.freeze_adaptation_on_saturation:
-            self._m_hat_dot = 0.0
-            self._xi_hat_dot[:] = 0.0
-        signals = {name: sig[s].copy() for name, s in SIGNAL_SLICES.items()}
-        signals["m_hat"] = self.m_hat
-        signals["xi_hat"] = self.xi_hat.copy()
-        return ControlOutput(thrust, signals["tau_d"], signals["omega_c"], signals, saturated)
+        saturated = thrust > c.thrust_max
+        if saturated and c.freeze_adaptation_on_saturation:
+            rates[:] = 0.0
+        else:
+            rates *= self._rate_gains
+        values = sig.copy()
+        return ControlOutput(thrust, values[SIG_TAU], values[SIG_OMEGA_C], Signals(SIGNAL_LAYOUT, values), saturated)

@@ -23,29 +23,35 @@ _GUST = 8
 
 
 @njit(cache=True)
-def disturbance_at(packed, t):
-    """Force d1 [N] in NED and torque d2 [N m] in body FRD at time t [s]."""
-    force = np.zeros(3)
-    torque = np.zeros(3)
+def disturbance_into(packed, t, out):
+    """Write d1 [N] in NED into out[0:3] and d2 [N m] in body FRD into out[3:6], at time t [s]."""
+    for j in range(6):
+        out[j] = 0.0
     base = int(packed[0])
     if base == PAPER:
         wave = np.sin(np.pi * t / 10.0) + np.sin(np.pi * t / 100.0)
-        force[:] = wave * 0.1 * packed[1]
-        torque[:] = wave * 0.01 * packed[2]
+        for j in range(3):
+            out[j] = wave * 0.1 * packed[1]
+            out[3 + j] = wave * 0.01 * packed[2]
     elif base == WIND:
-        force[0] = packed[3]
-        force[1] = packed[4]
-        force[2] = packed[5]
+        for j in range(3):
+            out[j] = packed[3 + j]
     n = int(packed[6])
     for i in range(n):
         k = _HEADER + _GUST * i
         t0, dur = packed[k], packed[k + 1]
         if t0 <= t < t0 + dur:
             shape = 0.5 * (1.0 - np.cos(2.0 * np.pi * (t - t0) / dur))
-            for j in range(3):
-                force[j] += shape * packed[k + 2 + j]
-                torque[j] += shape * packed[k + 5 + j]
-    return force, torque
+            for j in range(6):
+                out[j] += shape * packed[k + 2 + j]
+
+
+@njit(cache=True)
+def disturbance_at(packed, t):
+    """Force d1 [N] in NED and torque d2 [N m] in body FRD at time t [s]."""
+    out = np.empty(6)
+    disturbance_into(packed, t, out)
+    return out[:3].copy(), out[3:].copy()
 
 
 @dataclass(frozen=True)

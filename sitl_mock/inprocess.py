@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.mission import Mission
-from companion.state import Reference, VehicleState
+from companion.state import Reference, Signals, VehicleState
 from sitl_mock.plant import OMEGA, POS, SIGMA, VEL, Plant
 
 SETTLE_BAND_M = 0.05
@@ -84,7 +84,9 @@ def fly(mission: Mission, controller, plant: Plant, *, controller_rate: float = 
     n = int(round(duration / dt_ctrl)) + 1
     times = np.arange(n) * dt_ctrl
     ref_pos, ref_yaw = mission.trajectory.sample_many(times)
-    phases = [mission.trajectory.phase_at(t) for t in times]
+    traj = mission.trajectory
+    segment = np.clip(np.searchsorted(traj.starts, times, side="right") - 1, 0, len(traj.segments) - 1)
+    phases = [traj.segments[i].phase for i in segment]
 
     x = plant.initial_state(mission.start, mission.start_yaw)
     rec = {k: np.zeros((n, 3)) for k in ("position", "velocity", "sigma", "omega", "torque")}
@@ -92,7 +94,7 @@ def fly(mission: Mission, controller, plant: Plant, *, controller_rate: float = 
     rotor = np.zeros((n, 4))
     saturated = np.zeros(n, dtype=bool)
     thrust_saturated = np.zeros(n, dtype=bool)
-    signals: dict[str, np.ndarray] = {}
+    layout, signal_rows = None, None
     thrust_limit = plant.vehicle.thrust_max
     sat = False
     wall = time.perf_counter()
@@ -102,11 +104,10 @@ def fly(mission: Mission, controller, plant: Plant, *, controller_rate: float = 
         ref = Reference(p[0], p[1], p[2], p[3], p[4], ref_yaw[k, 0], ref_yaw[k, 1], ref_yaw[k, 2])
         out = controller.step(times[k], state, ref, sat)
         u, sat = plant.allocate(min(out.thrust, thrust_limit), out.torque)
-        if not signals:
-            for name, value in out.signals.items():
-                signals[name] = np.zeros((n,) + np.shape(value))
-        for name, value in out.signals.items():
-            signals[name][k] = value
+        sig = out.signals if isinstance(out.signals, Signals) else Signals.from_dict(out.signals)
+        if layout is None:
+            layout, signal_rows = sig.layout, np.zeros((n, sig.values.size))
+        signal_rows[k] = sig.values
         rec["position"][k] = x[POS]
         rec["velocity"][k] = x[VEL]
         rec["sigma"][k] = x[SIGMA]
@@ -118,6 +119,7 @@ def fly(mission: Mission, controller, plant: Plant, *, controller_rate: float = 
         thrust_saturated[k] = out.thrust > thrust_limit
         x = plant.advance(x, u, dt_plant, n_sub)
     wall = time.perf_counter() - wall
+    signals = {name: signal_rows[:, index] for name, index in layout.items()}
     return FlightRecord(times, rec["position"], rec["velocity"], rec["sigma"], rec["omega"],
                         ref_pos[:, 0].copy(), ref_pos[:, 1].copy(), signals, thrust, rec["torque"], rotor,
                         saturated, phases, plant.vehicle.mass, plant.vehicle.inertia, wall,

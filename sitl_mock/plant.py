@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from companion.mrp import cross, mrp_kinematics, mrp_to_dcm, yaw_of_dcm
-from sitl_mock.disturbance import Disturbance, disturbance_at
+from companion.mrp import mrp_to_dcm, yaw_of_dcm
+from sitl_mock.disturbance import Disturbance, disturbance_into
 from sitl_mock.vehicle import Vehicle
 
 T, POS, VEL, SIGMA, OMEGA, ROTORS = 0, slice(1, 4), slice(4, 7), slice(7, 10), slice(10, 13), slice(13, 17)
@@ -69,31 +69,53 @@ def allocate(thrust, torque, p):
 
 
 @njit(cache=True)
+def derivative_into(x, command, p, dist, work, dx):
+    """Write dx/dt of the plant at x with rotor commands ``command`` into ``dx``; ``work`` is 6 floats."""
+    u0, u1, u2, u3 = x[13], x[14], x[15], x[16]
+    tmax = p[P_TMAX]
+    thrust = tmax * (u0 + u1 + u2 + u3)
+    tau_x = p[P_LROLL] * tmax * (-u0 + u1 + u2 - u3)
+    tau_y = p[P_LPITCH] * tmax * (u0 - u1 + u2 - u3)
+    tau_z = p[P_QMAX] * (u0 + u1 - u2 - u3)
+    disturbance_into(dist, x[0], work)
+    s1, s2, s3 = x[7], x[8], x[9]
+    w1, w2, w3 = x[10], x[11], x[12]
+    n2 = s1 * s1 + s2 * s2 + s3 * s3
+    den = (1.0 + n2) * (1.0 + n2)
+    a = 4.0 * (1.0 - n2) / den
+    b = 8.0 / den
+    # Third column of R(sigma): the body z axis in NED.
+    r02 = a * s2 + b * s1 * s3
+    r12 = -a * s1 + b * s2 * s3
+    r22 = 1.0 + b * (s3 * s3 - n2)
+    m = p[P_MASS]
+    kdv = p[P_KDV]
+    dx[0] = 1.0
+    dx[1], dx[2], dx[3] = x[4], x[5], x[6]
+    dx[4] = (-r02 * thrust + work[0] - kdv * x[4]) / m
+    dx[5] = (-r12 * thrust + work[1] - kdv * x[5]) / m
+    dx[6] = (-r22 * thrust + work[2] - kdv * x[6]) / m + p[P_G]
+    # sigma_dot = G(sigma) omega, eq. (3).
+    h = 0.5 * (1.0 - n2)
+    sw = s1 * w1 + s2 * w2 + s3 * w3
+    dx[7] = 0.5 * (h * w1 + (s2 * w3 - s3 * w2) + s1 * sw)
+    dx[8] = 0.5 * (h * w2 + (s3 * w1 - s1 * w3) + s2 * sw)
+    dx[9] = 0.5 * (h * w3 + (s1 * w2 - s2 * w1) + s3 * sw)
+    jx, jy, jz = p[P_JX], p[P_JY], p[P_JZ]
+    kdw = p[P_KDW]
+    dx[10] = (-(w2 * jz * w3 - w3 * jy * w2) + tau_x + work[3] - kdw * w1) / jx
+    dx[11] = (-(w3 * jx * w1 - w1 * jz * w3) + tau_y + work[4] - kdw * w2) / jy
+    dx[12] = (-(w1 * jy * w2 - w2 * jx * w1) + tau_z + work[5] - kdw * w3) / jz
+    tau = p[P_TAU]
+    for i in range(4):
+        dx[13 + i] = (min(max(command[i], 0.0), 1.0) - x[13 + i]) / tau if tau > 0.0 else 0.0
+
+
+@njit(cache=True)
 def derivative(x, command, p, dist):
     """dx/dt of the plant at x with rotor commands ``command``; d1, d2 from ``dist``."""
-    dx = np.zeros(x.shape[0])
-    dx[0] = 1.0
-    u = x[13:17]
-    thrust, torque = rotor_wrench(u, p)
-    d_force, d_torque = disturbance_at(dist, x[0])
-    sigma = x[7:10]
-    omega = x[10:13]
-    r = mrp_to_dcm(sigma)
-    m = p[P_MASS]
-    for i in range(3):
-        dx[1 + i] = x[4 + i]
-        dx[4 + i] = (-r[i, 2] * thrust + d_force[i] - p[P_KDV] * x[4 + i]) / m
-    dx[6] += p[P_G]
-    dx[7:10] = mrp_kinematics(sigma) @ omega
-    j = np.empty(3)
-    j[0], j[1], j[2] = p[P_JX], p[P_JY], p[P_JZ]
-    gyro = cross(omega, j * omega)
-    for i in range(3):
-        dx[10 + i] = (-gyro[i] + torque[i] + d_torque[i] - p[P_KDW] * omega[i]) / j[i]
-    tau = p[P_TAU]
-    if tau > 0.0:
-        for i in range(4):
-            dx[13 + i] = (min(max(command[i], 0.0), 1.0) - u[i]) / tau
+    dx = np.empty(x.shape[0])
+    derivative_into(x, command, p, dist, np.empty(6), dx)
     return dx
 
 
@@ -116,30 +138,48 @@ def _ground_contact(x, p):
 
 
 @njit(cache=True)
-def rk4_step(x, command, dt, p, dist):
-    """One RK4 step of length dt [s] with rotor commands held; returns the new state."""
-    if p[P_TAU] <= 0.0:
-        x = x.copy()
-        for i in range(4):
-            x[13 + i] = min(max(command[i], 0.0), 1.0)
-    k1 = derivative(x, command, p, dist)
-    k2 = derivative(x + 0.5 * dt * k1, command, p, dist)
-    k3 = derivative(x + 0.5 * dt * k2, command, p, dist)
-    k4 = derivative(x + dt * k3, command, p, dist)
-    out = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+def _rk4_into(x, command, dt, p, dist, buf):
+    """One RK4 step from x into buf[5] (buf: 6 state-sized rows); shadow switch and ground contact."""
+    k1, k2, k3, k4, stage, out = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5]
+    work = np.empty(6)
+    n = x.shape[0]
+    derivative_into(x, command, p, dist, work, k1)
+    for i in range(n):
+        stage[i] = x[i] + 0.5 * dt * k1[i]
+    derivative_into(stage, command, p, dist, work, k2)
+    for i in range(n):
+        stage[i] = x[i] + 0.5 * dt * k2[i]
+    derivative_into(stage, command, p, dist, work, k3)
+    for i in range(n):
+        stage[i] = x[i] + dt * k3[i]
+    derivative_into(stage, command, p, dist, work, k4)
+    for i in range(n):
+        out[i] = x[i] + (dt / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     s2 = out[7] * out[7] + out[8] * out[8] + out[9] * out[9]
     if s2 > 1.0:
-        out[7:10] = -out[7:10] / s2
+        for i in range(7, 10):
+            out[i] = -out[i] / s2
     _ground_contact(out, p)
-    return out
 
 
 @njit(cache=True)
 def rk4_advance(x, command, dt, n, p, dist):
-    """``n`` RK4 steps of dt [s] with the commands held (zero-order hold)."""
+    """``n`` RK4 steps of dt [s] with the rotor commands held (zero-order hold); returns the new state."""
+    buf = np.empty((6, x.shape[0]))
+    state = x.copy()
+    if p[P_TAU] <= 0.0:
+        for i in range(4):
+            state[13 + i] = min(max(command[i], 0.0), 1.0)
     for _ in range(n):
-        x = rk4_step(x, command, dt, p, dist)
-    return x
+        _rk4_into(state, command, dt, p, dist, buf)
+        state[:] = buf[5]
+    return state
+
+
+@njit(cache=True)
+def rk4_step(x, command, dt, p, dist):
+    """One RK4 step of length dt [s] with the rotor commands held; returns the new state."""
+    return rk4_advance(x, command, dt, 1, p, dist)
 
 
 class Plant:

@@ -132,3 +132,13 @@ def test_skew_and_cross():
     assert np.allclose(mrp.skew(a) @ b, np.cross(a, b))
     assert np.allclose(mrp.cross(a, b), np.cross(a, b))
     assert np.allclose(mrp.vee(mrp.skew(a)), a)
+
+
+def test_eq_30_needs_a_factor_two():
+    """D11: |sin(alpha/2)| = 2|sigma|/(1 + |sigma|^2), not |sigma|/(1 + |sigma|^2) as printed in (30)."""
+    for q in QUATS[:50]:
+        sigma = mrp.quat_to_mrp(q)
+        alpha = 2 * np.arccos(min(1.0, abs(q[0])))
+        n = np.linalg.norm(sigma)
+        assert abs(np.sin(alpha / 2)) == pytest.approx(2 * n / (1 + n * n), abs=1e-9)
+        assert abs(np.sin(alpha / 2)) <= 2 * n + 1e-12

@@ -1,0 +1,107 @@
+"""``companion``: fly PX4 in OFFBOARD with the MSMC over MAVLink (see docs/companion.md).
+
+Exit codes: 0 mission completed, 1 aborted safely, 2 bad usage or configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        print(f"companion: error: {message} (see companion --help)", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def _rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of Hz, got {text!r}") from None
+    if not 1.0 <= value <= 250.0:
+        raise argparse.ArgumentTypeError(f"must be in [1, 250] Hz, got {text}")
+    return value
+
+
+def _id(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number in [1, 255], got {text!r}") from None
+    if not 1 <= value <= 255:
+        raise argparse.ArgumentTypeError(f"must be in [1, 255], got {text}")
+    return value
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT (e.g. 127.0.0.1:9870), got {text!r}")
+    return host, int(port)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="companion", description="Fly a PX4 multicopter in OFFBOARD with the adaptive "
+                "multiple-sliding-mode MRP controller (body rates + thrust over MAVLink).")
+    p.add_argument("--connect", required=True, metavar="URL",
+                   help="pymavlink connection string: udp:HOST:PORT (listen), udpin:, udpout:, tcp:HOST:PORT, "
+                        "or a serial device (/dev/ttyACM0, with --baud)")
+    p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    p.add_argument("--mission", default="paper_takeoff_hover_land", metavar="FILE",
+                   help="mission TOML file or name in config/missions (default: the paper's take-off, hover, landing)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="companion TOML (thrust model, limits, geofence, ...; optional [msmc] overrides of "
+                        "config/controller.toml); default config/companion.toml")
+    p.add_argument("--rate", type=_rate, default=100.0, metavar="HZ", help="control rate, 1..250 Hz (default 100)")
+    p.add_argument("--log-dir", type=Path, default=Path("logs"), metavar="DIR", help="where the .tlog goes (default logs/)")
+    p.add_argument("--sysid", type=_id, default=None, help="our system id (default: the vehicle's)")
+    p.add_argument("--compid", type=_id, default=191, help="our component id (default 191, onboard computer)")
+    p.add_argument("--dry-run", action="store_true", help="connect, check and report; send no control")
+    p.add_argument("--yes", action="store_true", help="skip the confirmation prompt")
+    p.add_argument("--live-udp", type=_host_port, default=None, metavar="HOST:PORT",
+                   help="stream control signals as JSON datagrams (PlotJuggler UDP server, port 9870)")
+    p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        from companion.app import Companion, Options
+        from companion.config import ConfigError
+        from companion.link import LinkError
+        from companion.mission import load_mission
+        from companion.settings import load_settings
+    except Exception as exc:  # a broken installation
+        print(f"companion: error: cannot import the companion: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        cfg, gains = load_settings(args.config)
+        mission = load_mission(args.mission)
+    except ConfigError as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    options = Options(connect=args.connect, mission_name=args.mission, rate=args.rate, log_dir=args.log_dir,
+                      sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
+                      live_udp=args.live_udp, quiet=args.quiet)
+    app = Companion(options, cfg, gains, mission)
+    try:
+        return app.run()
+    except LinkError as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("companion: interrupted", file=sys.stderr)
+        return EXIT_ABORTED
+    except Exception as exc:  # never a traceback for the operator; the log keeps what happened
+        print(f"companion: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_ABORTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

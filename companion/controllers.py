@@ -1,0 +1,57 @@
+"""Build any of the companion's controllers by name, with the model knowledge it flies with.
+
+``make_controller(name, config_path=None, mass=, inertia=, vehicle=, **fields)``:
+``mass`` [kg] and ``inertia`` [kg m^2] are the controller's model of the vehicle
+(e.g. 0.8 x truth), ``vehicle`` (a ``sitl_mock.vehicle.Vehicle`` or anything with
+``thrust_max``, ``body.gravity`` and ``rotors``) supplies the thrust limit, gravity and
+the cascade's torque authority; other keywords replace fields of the config table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from companion import config
+from companion.cascade import CascadeConfig, CascadeController, torque_scale_of
+from companion.config import ConfigError
+from companion.geometric import GeometricConfig, GeometricController
+from companion.msmc import MsmcConfig, MsmcController
+
+CONTROLLERS = ("msmc", "cascade", "geometric")
+
+
+def _vehicle_fields(name: str, vehicle) -> dict:
+    if vehicle is None:
+        return {}
+    fields = {"thrust_max": float(vehicle.thrust_max)}
+    if name == "cascade":
+        r = vehicle.rotors
+        fields["torque_scale"] = torque_scale_of(r.thrust_max, r.arm_roll, r.arm_pitch, r.torque_max)
+    return fields
+
+
+def make_controller(name: str, config_path=None, *, mass: float | None = None, inertia=None, vehicle=None,
+                    table: str | None = None, **fields):
+    """A fresh controller ``name`` (one of CONTROLLERS) from table ``table`` (default: ``name``) of ``config_path``."""
+    if name not in CONTROLLERS:
+        raise ConfigError(f"controller must be one of {', '.join(CONTROLLERS)}, got {name!r}")
+    path = config_path or config.CONFIG_DIR / "controller.toml"
+    section = table or name
+    gravity = float(vehicle.body.gravity) if vehicle is not None else 9.81
+    model = _vehicle_fields(name, vehicle)
+    if name == "msmc":
+        if mass is not None:
+            model["mass_initial"] = float(mass)
+        if inertia is not None:
+            model["inertia_initial"] = tuple(float(v) for v in inertia)
+        cfg = dataclasses.replace(config.load(MsmcConfig, path, section), **model, **fields)
+        return MsmcController(cfg, gravity=gravity)
+    if mass is not None:
+        model["mass"] = float(mass)
+    if name == "cascade":
+        cfg = dataclasses.replace(config.load(CascadeConfig, path, section), **model, **fields)
+        return CascadeController(cfg, gravity=gravity)
+    if inertia is not None:
+        model["inertia"] = tuple(float(v) for v in inertia)
+    cfg = dataclasses.replace(config.load(GeometricConfig, path, section), **model, **fields)
+    return GeometricController(cfg, gravity=gravity)

@@ -1,0 +1,120 @@
+#!/usr/bin/env python3
+"""Speed figures: controller step, plant step, in-process real-time factor (and, when asked, the MAVLink ones).
+
+    python tools/bench.py                 # in-process figures
+    python tools/bench.py --all           # plus the mock's and the companion's figures
+
+Medians over batches; the machine's load shows up in the spread, which is printed too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+from companion.mission import load_mission  # noqa: E402
+from companion.state import Reference, VehicleState  # noqa: E402
+from simulate import make_controller  # noqa: E402
+from sitl_mock.disturbance import Disturbance  # noqa: E402
+from sitl_mock.inprocess import fly  # noqa: E402
+from sitl_mock.plant import Plant  # noqa: E402
+from sitl_mock.vehicle import load_vehicle  # noqa: E402
+
+
+def per_call_us(fn, calls: int = 2000, batches: int = 15) -> tuple[float, float, float]:
+    """Median, min and max over batches of the time of one call [us]."""
+    fn()
+    results = []
+    for _ in range(batches):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        results.append((time.perf_counter() - start) / calls * 1e6)
+    return float(np.median(results)), float(min(results)), float(max(results))
+
+
+def bench_inprocess(controller_name: str = "msmc") -> dict:
+    vehicle = load_vehicle()
+    controller = make_controller(controller_name, None, vehicle, -0.2, -0.2)
+    ref = load_mission("circle").trajectory.sample(12.0)
+    state = VehicleState(ref.position + 0.05, ref.velocity + 0.1, np.array([0.01, -0.02, 0.3]), np.array([0.1, 0.2, 0.3]))
+    clock = itertools.count(0.0, 0.004)
+    ctrl = per_call_us(lambda: controller.step(next(clock), state, ref))
+
+    plant = Plant(vehicle, Disturbance("paper"))
+    x = plant.initial_state((0.0, 0.0, -5.0))
+    u = np.full(4, vehicle.hover_command())
+    step = per_call_us(lambda: plant.step(x, u, 1e-3))
+    batch = per_call_us(lambda: plant.advance(x, u, 1e-3, 1000), calls=20, batches=9)
+
+    mission = load_mission("paper_takeoff_hover_land")
+    fly(mission, make_controller(controller_name, None, vehicle, -0.2, -0.2), Plant(vehicle, Disturbance("paper")),
+        duration=1.0)
+    factors = []
+    for _ in range(5):
+        rec = fly(mission, make_controller(controller_name, None, vehicle, -0.2, -0.2),
+                  Plant(vehicle, Disturbance("paper")), duration=20.0)
+        factors.append(20.0 / rec.wall_time_s)
+    return {
+        "controller": controller_name,
+        "controller_step_us": ctrl,
+        "plant_rk4_step_us": step,
+        "plant_rk4_step_in_batch_us": tuple(v / 1000 for v in batch),
+        "inprocess_realtime_factor_20s_250Hz_ctrl_1kHz_plant": (float(np.median(factors)), min(factors), max(factors)),
+    }
+
+
+def show(figures: dict) -> None:
+    for key, value in figures.items():
+        if isinstance(value, tuple):
+            print(f"  {key:55s} median {value[0]:9.2f}   (min {value[1]:.2f}, max {value[2]:.2f})")
+        else:
+            print(f"  {key:55s} {value}")
+
+
+def run_tool(script: str) -> dict | None:
+    path = ROOT / "tools" / script
+    if not path.exists():
+        print(f"  ({script} not present)")
+        return None
+    proc = subprocess.run([sys.executable, str(path), "--json"], capture_output=True, text=True, timeout=1800)
+    if proc.returncode != 0:
+        print(f"  {script} failed: {proc.stderr.strip().splitlines()[-1:] }")
+        return None
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--all", action="store_true", help="also run the MAVLink benchmarks (mock, companion)")
+    p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"))
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    figures = {"inprocess": bench_inprocess(args.controller)}
+    if args.all:
+        for name, script in (("sitl_mock", "bench_mock.py"), ("companion", "bench_companion.py")):
+            result = run_tool(script)
+            if result is not None:
+                figures[name] = result
+    if args.json:
+        print(json.dumps(figures))
+        return 0
+    for section, values in figures.items():
+        print(f"{section}:")
+        show(values) if isinstance(values, dict) else print(f"  {values}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
