@@ -88,3 +88,21 @@ def test_simulate_tool_rejects_bad_input_in_one_line(tmp_path, argv, message):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_boundary_layer_removes_chattering_at_no_cost():
+    """eta2 sgn(s4) at 250 Hz flips every sample; sat(s4/phi) does not, and tracks as well."""
+    mission = load_mission("circle")
+    runs = {}
+    for phi in (0.0, 0.05):
+        ctrl = make_controller("msmc", None, VEHICLE, -0.2, -0.2, overrides={"phi": phi})
+        rec = fly(mission, ctrl, Plant(VEHICLE, Disturbance("paper")), duration=20.0)
+        after = rec.t >= 5.0
+        torque_rate = np.diff(rec.torque[after], axis=0) * 250.0
+        sign_flips = np.mean(np.abs(np.diff(np.sign(rec.signals["s4"][after]), axis=0)) > 0)
+        runs[phi] = (np.sqrt(np.mean(torque_rate**2)), sign_flips,
+                     np.sqrt(np.mean(rec.position_error[after] ** 2)))
+    (chatter_sgn, flips_sgn, rms_sgn), (chatter_sat, _, rms_sat) = runs[0.0], runs[0.05]
+    assert flips_sgn > 0.3                      # s4 changes sign on a large share of samples
+    assert chatter_sat < chatter_sgn / 3
+    assert rms_sat < 1.1 * rms_sgn
