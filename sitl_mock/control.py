@@ -206,13 +206,17 @@ class PositionControl:
         p = np.array((params["MPC_XY_VEL_P_ACC"], params["MPC_XY_VEL_P_ACC"], params["MPC_Z_VEL_P_ACC"]))
         i_gain = np.array((params["MPC_XY_VEL_I_ACC"], params["MPC_XY_VEL_I_ACC"], params["MPC_Z_VEL_I_ACC"]))
         acc = p * err + self.integral + np.where(np.isfinite(acc_ff), acc_ff, 0.0)
-        self.integral = np.clip(self.integral + i_gain * err * dt, -g, g)
         thr = (acc - np.array((0.0, 0.0, g))) * (hover / g)
         thr_min, thr_max = params["MPC_THR_MIN"], params["MPC_THR_MAX"]
+        integrate = np.ones(3, dtype=bool)
+        if (thr[2] > -thr_min and err[2] > 0.0) or (thr[2] < -thr_max and err[2] < 0.0):
+            integrate[2] = False
         thr[2] = min(max(thr[2], -thr_max), -thr_min)
         tilt = np.tan(np.radians(params["MPC_TILTMAX_AIR"]))
         lateral = np.hypot(thr[0], thr[1])
         lateral_max = min(-thr[2] * tilt, np.sqrt(max(thr_max ** 2 - thr[2] ** 2, 0.0)))
         if lateral > lateral_max:
             thr[:2] *= lateral_max / lateral
+            integrate[:2] = False
+        self.integral = np.where(integrate, np.clip(self.integral + i_gain * err * dt, -g, g), self.integral)
         return thr

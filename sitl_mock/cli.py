@@ -1,0 +1,164 @@
+"""``sitl-mock``: command line of the PX4 SITL stand-in (see docs/sitl_mock.md)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+
+from companion.config import ConfigError
+from sitl_mock.disturbance import MODELS, Gust
+from sitl_mock.vehicle import load_vehicle
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        self.exit(2, f"sitl-mock: error: {message}\n")
+
+
+def _number(lo: float, hi: float, kind=float):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number in [{lo:g}, {hi:g}], got {text!r}") from None
+        if not (lo <= value <= hi) or (isinstance(value, float) and not math.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"must be in [{lo:g}, {hi:g}], got {text!r}")
+        return value
+    return parse
+
+
+def _floats(text: str, count: int) -> tuple[float, ...]:
+    values = tuple(float(v) for v in text.split(","))
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise ValueError
+    return values
+
+
+def _blackout(text: str) -> tuple[float, float]:
+    try:
+        start, duration = _floats(text.replace(":", ","), 2)
+        if start < 0 or duration <= 0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:DURATION in seconds (>= 0, > 0), got {text!r}") from None
+    return start, start + duration
+
+
+def _mass_change(text: str) -> tuple[float, float]:
+    try:
+        when, mass = _floats(text.replace(":", ","), 2)
+        if when < 0 or not 0.05 <= mass <= 100.0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected TIME:KG (time >= 0 s, mass in [0.05, 100]), got {text!r}") from None
+    return when, mass
+
+
+def _gust(text: str) -> Gust:
+    try:
+        parts = text.split(":")
+        if len(parts) not in (3, 4):
+            raise ValueError
+        start, duration = float(parts[0]), float(parts[1])
+        force = _floats(parts[2], 3)
+        torque = _floats(parts[3], 3) if len(parts) == 4 else (0.0, 0.0, 0.0)
+        if start < 0 or duration <= 0 or not math.isfinite(start + duration):
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected START:DURATION:FX,FY,FZ[:TX,TY,TZ] (s, s, N NED, N m body), got {text!r}") from None
+    return Gust(start, duration, force, torque)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="sitl-mock", description="PX4 SITL (SIH quad) stand-in speaking MAVLink, flying the paper's "
+                                              "rigid-body dynamics.")
+    port = _number(1, 65535, int)
+    p.add_argument("--instance", type=_number(0, 99, int), default=0,
+                   help="PX4 SITL instance: ports 18570+N, 14580+N -> 14540+N, system id N+1")
+    p.add_argument("--gcs-port", type=port, help="local UDP port of the GCS link (default 18570+N)")
+    p.add_argument("--gcs-remote-port", type=port, default=14550, help="GCS link sends to this port (14550)")
+    p.add_argument("--onboard-port", type=port, help="local UDP port of the onboard link (default 14580+N)")
+    p.add_argument("--onboard-remote-port", type=port, help="onboard link sends to this port (default 14540+N)")
+    p.add_argument("--remote-host", default="127.0.0.1", help="host both links send to until latched")
+    p.add_argument("--bind", default="0.0.0.0", help="address the links bind to")
+    p.add_argument("--vehicle", default="default", help="vehicle file or preset name (default, sih)")
+    p.add_argument("--disturbance", choices=MODELS, default="paper", help="disturbance model (default paper)")
+    p.add_argument("--speed", type=_number(0.01, 1000.0), default=1.0, help="simulation clock / wall clock")
+    p.add_argument("--lockstep", action="store_true", help="advance one period per received setpoint")
+    p.add_argument("--lockstep-period", type=_number(0.002, 1.0), default=0.01,
+                   help="simulated seconds per lockstep period, a multiple of 0.002 (0.01)")
+    p.add_argument("--lockstep-grace", type=_number(0.0005, 10.0), default=0.05,
+                   help="wall seconds to wait for a setpoint before advancing anyway (0.05)")
+    p.add_argument("--seed", type=_number(0, 2 ** 31 - 1, int), default=0, help="seed of noise, gusts, losses")
+    p.add_argument("--quiet", action="store_true", help="no state-change lines on stdout")
+    p.add_argument("--loss", type=_number(0.0, 1.0), default=0.0, help="fraction of datagrams lost both ways")
+    p.add_argument("--loss-in", type=_number(0.0, 1.0), help="fraction of incoming datagrams lost")
+    p.add_argument("--loss-out", type=_number(0.0, 1.0), help="fraction of outgoing messages lost")
+    p.add_argument("--latency", type=_number(0.0, 5.0), default=0.0,
+                   help="added one-way latency in simulated seconds, both directions")
+    p.add_argument("--blackout", type=_blackout, action="append", default=[], metavar="START:DURATION",
+                   help="send nothing during this simulated window (repeatable)")
+    p.add_argument("--mass-change", type=_mass_change, action="append", default=[], metavar="TIME:KG",
+                   help="set the true mass at this simulated time (repeatable)")
+    p.add_argument("--gust", type=_gust, action="append", default=[], metavar="START:DUR:FX,FY,FZ[:TX,TY,TZ]",
+                   help="add a (1-cos) gust (repeatable)")
+    p.add_argument("--boot-checks-time", type=_number(0.0, 60.0), default=3.0,
+                   help="simulated seconds after boot before arming is allowed (PX4 SITL: about 3)")
+    p.add_argument("--duration", type=_number(0.0, 1e9), default=math.inf,
+                   help="exit after this many simulated seconds")
+    return p
+
+
+def _terminate(signum, frame):
+    raise SystemExit(0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    period_ticks = args.lockstep_period / 0.002
+    if abs(period_ticks - round(period_ticks)) > 1e-6:
+        print(f"sitl-mock: error: --lockstep-period must be a multiple of 0.002 s, got {args.lockstep_period:g}",
+              file=sys.stderr)
+        return 2
+    try:
+        vehicle = load_vehicle(args.vehicle)
+    except ConfigError as exc:
+        print(f"sitl-mock: error: --vehicle {exc}", file=sys.stderr)
+        return 2
+    from sitl_mock.server import MockServer, Options
+
+    opt = Options(instance=args.instance, gcs_port=args.gcs_port, gcs_remote_port=args.gcs_remote_port,
+                  onboard_port=args.onboard_port, onboard_remote_port=args.onboard_remote_port,
+                  remote_host=args.remote_host, bind_host=args.bind, vehicle=vehicle, disturbance=args.disturbance,
+                  speed=args.speed, lockstep=args.lockstep, lockstep_period=args.lockstep_period,
+                  lockstep_grace=args.lockstep_grace, seed=args.seed, quiet=args.quiet,
+                  loss_in=args.loss if args.loss_in is None else args.loss_in,
+                  loss_out=args.loss if args.loss_out is None else args.loss_out, latency=args.latency,
+                  blackouts=tuple(args.blackout), mass_changes=tuple(args.mass_change), gusts=tuple(args.gust),
+                  boot_checks_time=args.boot_checks_time, duration=args.duration)
+    try:
+        server = MockServer(opt)
+    except OSError as exc:
+        print(f"sitl-mock: error: cannot open UDP links: {exc}", file=sys.stderr)
+        return 1
+    signal.signal(signal.SIGTERM, _terminate)
+    if not args.quiet:
+        g, o = server.links
+        mode = "lockstep" if args.lockstep else f"speed {args.speed:g}"
+        print(f"[sitl_mock] PX4 SITL stand-in: system {server.sysid}, vehicle {vehicle.name}, disturbance "
+              f"{args.disturbance}, {mode}; GCS link udp {g.local_port} -> {g.remote[0]}:{g.remote[1]}, "
+              f"onboard link udp {o.local_port} -> {o.remote[0]}:{o.remote[1]}", flush=True)
+    try:
+        server.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

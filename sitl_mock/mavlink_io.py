@@ -1,0 +1,337 @@
+"""MAVLink I/O of the mock: UDP links with PX4's address latching, fault injection, and
+one encoder function per outgoing message. The only module that encodes or decodes MAVLink.
+
+Times are simulation seconds; outgoing timestamps are derived from them.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+MAX_DATAGRAM = 2048
+SETPOINT_IDS = (mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
+PX4_CAPABILITIES = (mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                    | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | mavlink2.MAV_PROTOCOL_CAPABILITY_FTP
+                    | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                    | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | mavlink2.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+PX4_VERSION = (1, 16, 0, 0)
+MSG_IDS = {name[len("MAVLINK_MSG_ID_"):]: value for name, value in vars(mavlink2).items()
+           if name.startswith("MAVLINK_MSG_ID_")}
+
+
+@dataclass
+class Faults:
+    """Fault injection of one link: loss fractions, one-way latency [s], blackout windows [s]."""
+
+    loss_in: float = 0.0
+    loss_out: float = 0.0
+    latency: float = 0.0
+    blackouts: tuple[tuple[float, float], ...] = ()
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+
+    def blacked_out(self, now: float) -> bool:
+        return any(start <= now < end for start, end in self.blackouts)
+
+
+class Link:
+    """One UDP MAVLink link: binds ``local_port``, sends to ``remote`` until latched."""
+
+    def __init__(self, name: str, mode: str, local_port: int, remote: tuple[str, int], sysid: int, compid: int,
+                 faults: Faults | None = None, bind_host: str = "0.0.0.0"):
+        self.name, self.mode = name, mode
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind((bind_host, local_port))
+        self.sock.setblocking(False)
+        self.local_port = self.sock.getsockname()[1]
+        self.remote = remote
+        self.latched = False
+        self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.faults = faults or Faults()
+        self.inbox: deque = deque()
+        self.outbox: deque = deque()
+        self.setpoints_received = 0
+        self.counters = dict(datagrams=0, messages=0, bad_crc=0, malformed=0, oversized=0, dropped_in=0,
+                             dropped_out=0, blacked_out=0, sent=0, send_errors=0)
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def set_ids(self, sysid: int, compid: int) -> None:
+        self.mav.srcSystem, self.mav.srcComponent = sysid, compid
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _parse(self, data: bytes) -> list:
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception:
+            self.counters["malformed"] += 1
+            return []
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                key = "bad_crc" if "CRC" in str(getattr(m, "reason", "")).upper() else "malformed"
+                self.counters[key] += 1
+            else:
+                good.append(m)
+        if mav.buf_len() > 0:
+            self.counters["malformed"] += 1
+        return good
+
+    def receive(self, now: float) -> list:
+        """Drain the socket; messages whose (simulated) latency has elapsed, oldest first."""
+        c = self.counters
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            c["datagrams"] += 1
+            if not self.latched:
+                self.remote = addr
+                self.latched = True
+            if len(data) > MAX_DATAGRAM:
+                c["oversized"] += 1
+                continue
+            f = self.faults
+            if f.loss_in > 0.0 and f.rng.random() < f.loss_in:
+                c["dropped_in"] += 1
+                continue
+            for m in self._parse(data):
+                c["messages"] += 1
+                if m.get_msgId() in SETPOINT_IDS:
+                    self.setpoints_received += 1
+                self.inbox.append((now + f.latency, m))
+        out = []
+        while self.inbox and self.inbox[0][0] <= now + 1e-12:
+            out.append(self.inbox.popleft()[1])
+        return out
+
+    def send(self, msg, now: float) -> None:
+        """Encode and send ``msg`` now or after the link's latency, subject to loss/blackout."""
+        f = self.faults
+        if f.blackouts and f.blacked_out(now):
+            self.counters["blacked_out"] += 1
+            return
+        if f.loss_out > 0.0 and f.rng.random() < f.loss_out:
+            self.counters["dropped_out"] += 1
+            return
+        data = msg.pack(self.mav)
+        if f.latency > 0.0:
+            self.outbox.append((now + f.latency, data))
+            return
+        self._sendto(data)
+
+    def flush(self, now: float) -> None:
+        """Send delayed datagrams that are due."""
+        while self.outbox and self.outbox[0][0] <= now + 1e-12:
+            self._sendto(self.outbox.popleft()[1])
+
+    def _sendto(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.remote)
+            self.counters["sent"] += 1
+        except OSError:
+            self.counters["send_errors"] += 1
+
+
+# --------------------------------------------------------------------------- helpers
+
+def boot_ms(now: float) -> int:
+    return int(now * 1000.0) & 0xFFFFFFFF
+
+
+def boot_us(now: float) -> int:
+    return int(now * 1e6)
+
+
+def int32_as_float(value: int) -> float:
+    """PX4's PARAM_ENCODE_BYTEWISE: the int32 bit pattern read as a float."""
+    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+def float_as_int32(value: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", float(value)))[0]
+
+
+def uint32_as_float(value: int) -> float:
+    return struct.unpack("<f", struct.pack("<I", int(value) & 0xFFFFFFFF))[0]
+
+
+def decode_param_id(param_id) -> str:
+    if isinstance(param_id, bytes):
+        param_id = param_id.decode("ascii", "replace")
+    return str(param_id).split("\x00")[0]
+
+
+# --------------------------------------------------------------------------- encoders
+
+def send_heartbeat(link: Link, now: float, mav_type: int, base_mode: int, custom_mode: int, status: int):
+    link.send(link.mav.heartbeat_encode(mav_type, mavlink2.MAV_AUTOPILOT_PX4, base_mode, custom_mode, status, 3), now)
+
+
+def send_command_ack(link: Link, now: float, command: int, result: int, target_system: int, target_component: int):
+    link.send(link.mav.command_ack_encode(command, result, 0, 0, target_system, target_component), now)
+
+
+def send_statustext(link: Link, now: float, severity: int, text: str, chunk_id: int):
+    """STATUSTEXT as PX4: text ends in a tab; long texts in 50-character chunks."""
+    data = (text + "\t").encode("ascii", "replace")
+    chunks = [data[i:i + 50] for i in range(0, len(data), 50)] or [b""]
+    ident = chunk_id if len(chunks) > 1 else 0
+    for seq, chunk in enumerate(chunks):
+        link.send(link.mav.statustext_encode(severity, chunk, ident, seq), now)
+
+
+def send_attitude(link: Link, now: float, euler, omega):
+    link.send(link.mav.attitude_encode(boot_ms(now), euler[0], euler[1], euler[2], omega[0], omega[1], omega[2]), now)
+
+
+def send_attitude_quaternion(link: Link, now: float, q, omega):
+    link.send(link.mav.attitude_quaternion_encode(boot_ms(now), q[0], q[1], q[2], q[3], omega[0], omega[1], omega[2],
+                                                  [0.0, 0.0, 0.0, 0.0]), now)
+
+
+def send_local_position_ned(link: Link, now: float, pos, vel):
+    link.send(link.mav.local_position_ned_encode(boot_ms(now), pos[0], pos[1], pos[2], vel[0], vel[1], vel[2]), now)
+
+
+def send_odometry(link: Link, now: float, pos, q, vel, omega, pos_var: float, vel_var: float, att_var: float):
+    """ODOMETRY, frame and child frame LOCAL_NED (as PX4), diagonal covariances."""
+    pose_cov = [0.0] * 21
+    vel_cov = [0.0] * 21
+    for k, idx in enumerate((0, 6, 11, 15, 18, 20)):
+        pose_cov[idx] = pos_var if k < 3 else att_var
+        vel_cov[idx] = vel_var if k < 3 else att_var
+    link.send(link.mav.odometry_encode(
+        boot_us(now), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_NED, pos[0], pos[1], pos[2],
+        [q[0], q[1], q[2], q[3]], vel[0], vel[1], vel[2], omega[0], omega[1], omega[2], pose_cov, vel_cov, 0,
+        mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100), now)
+
+
+def send_highres_imu(link: Link, now: float, accel, gyro, mag, pressure_hpa: float, altitude: float):
+    link.send(link.mav.highres_imu_encode(boot_us(now), accel[0], accel[1], accel[2], gyro[0], gyro[1], gyro[2],
+                                          mag[0], mag[1], mag[2], pressure_hpa, 0.0, altitude, 25.0, 0x1FFF, 0), now)
+
+
+def send_attitude_target(link: Link, now: float, q, rates, thrust: float):
+    link.send(link.mav.attitude_target_encode(boot_ms(now), 0, [q[0], q[1], q[2], q[3]], rates[0], rates[1],
+                                              rates[2], thrust), now)
+
+
+def send_extended_sys_state(link: Link, now: float, landed_state: int):
+    link.send(link.mav.extended_sys_state_encode(mavlink2.MAV_VTOL_STATE_UNDEFINED, landed_state), now)
+
+
+SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+           | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+           | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+           | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink2.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+           | mavlink2.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+           | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink2.MAV_SYS_STATUS_AHRS
+           | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY)
+
+
+def send_sys_status(link: Link, now: float, armable: bool, voltage_mv: int, remaining: int):
+    """SYS_STATUS; the PREARM_CHECK health bit is set when the current mode can arm (as PX4)."""
+    present = SENSORS | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+    health = SENSORS | (mavlink2.MAV_SYS_STATUS_PREARM_CHECK if armable else 0)
+    link.send(link.mav.sys_status_encode(present, present, health, 200, voltage_mv, -1, remaining, 0, 0, 0, 0, 0, 0),
+              now)
+
+
+def send_battery_status(link: Link, now: float, voltage_mv: int, remaining: int):
+    cells = [voltage_mv] + [65535] * 9
+    link.send(link.mav.battery_status_encode(0, mavlink2.MAV_BATTERY_FUNCTION_ALL, mavlink2.MAV_BATTERY_TYPE_LIPO,
+                                             2500, cells, -1, -1, -1, remaining), now)
+
+
+def send_system_time(link: Link, now: float, unix_us: int):
+    link.send(link.mav.system_time_encode(unix_us, boot_ms(now)), now)
+
+
+def send_global_position_int(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: float, rel_alt_m: float,
+                             vel, yaw: float):
+    hdg = int(round(math.degrees(yaw) % 360.0 * 100.0)) % 36000
+    link.send(link.mav.global_position_int_encode(boot_ms(now), lat_e7, lon_e7, int(alt_m * 1000), int(rel_alt_m * 1000),
+                                                  _cm(vel[0]), _cm(vel[1]), _cm(vel[2]), hdg), now)
+
+
+def _cm(v: float) -> int:
+    return max(-32768, min(32767, int(round(v * 100.0))))
+
+
+def send_home_position(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: float, home_ned):
+    link.send(link.mav.home_position_encode(lat_e7, lon_e7, int(alt_m * 1000), home_ned[0], home_ned[1], home_ned[2],
+                                            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, boot_us(now)), now)
+
+
+def send_timesync(link: Link, now: float, tc1: int, ts1: int):
+    link.send(link.mav.timesync_encode(tc1, ts1), now)
+
+
+def send_vfr_hud(link: Link, now: float, groundspeed: float, heading_deg: int, throttle: int, alt: float, climb: float):
+    link.send(link.mav.vfr_hud_encode(groundspeed, groundspeed, heading_deg, throttle, alt, climb), now)
+
+
+def send_altitude(link: Link, now: float, amsl: float, local_up: float, relative: float):
+    link.send(link.mav.altitude_encode(boot_us(now), amsl, amsl, local_up, relative, math.nan, math.nan), now)
+
+
+def send_gps_raw_int(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: float, vel, yaw: float):
+    speed = int(min(65534, math.hypot(vel[0], vel[1]) * 100))
+    cog = int(math.degrees(math.atan2(vel[1], vel[0])) % 360.0 * 100) % 36000
+    link.send(link.mav.gps_raw_int_encode(boot_us(now), 3, lat_e7, lon_e7, int(alt_m * 1000), 70, 120, speed, cog, 16),
+              now)
+
+
+def send_servo_output_raw(link: Link, now: float, rotors):
+    pwm = [int(1000 + 1000 * min(max(u, 0.0), 1.0)) for u in rotors] + [0] * 4
+    link.send(link.mav.servo_output_raw_encode(boot_us(now) & 0xFFFFFFFF, 0, *pwm), now)
+
+
+def send_position_target_local_ned(link: Link, now: float, pos, vel, yaw: float):
+    link.send(link.mav.position_target_local_ned_encode(boot_ms(now), mavlink2.MAV_FRAME_LOCAL_NED, 0b0000_1101_1100_0000,
+                                                        pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], 0, 0, 0, yaw, 0),
+              now)
+
+
+def send_autopilot_version(link: Link, now: float, uid: int):
+    major, minor, patch, kind = PX4_VERSION
+    version = (major << 24) | (minor << 16) | (patch << 8) | kind
+    link.send(link.mav.autopilot_version_encode(PX4_CAPABILITIES, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                0x26AC, 0x0010, uid, [0] * 18), now)
+
+
+def send_message_interval(link: Link, now: float, msg_id: int, interval_us: int):
+    link.send(link.mav.message_interval_encode(msg_id, interval_us), now)
+
+
+def send_param_value(link: Link, now: float, name: str, value: float, kind: int, count: int, index: int):
+    """PARAM_VALUE; INT32 (6) and UINT32 (5) values are byte-copied into the float (as PX4)."""
+    if kind == 6:
+        wire = int32_as_float(value)
+    elif kind == 5:
+        wire = uint32_as_float(value)
+    else:
+        wire = float(value)
+    link.send(link.mav.param_value_encode(name.encode("ascii"), wire, kind, count, index & 0xFFFF), now)

@@ -1,0 +1,469 @@
+"""The mock's loop: simulation clock (real time, --speed, --lockstep), links, telemetry, glue.
+
+Simulation time advances in control ticks of ``TICK`` [s]; each tick runs the flight
+stack once and the plant for ``TICK / PHYSICS_DT`` RK4 steps.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.mrp import euler_to_quat, mrp_to_dcm, mrp_to_quat, quat_multiply, quat_to_euler
+from sitl_mock import flight_stack as fsm
+from sitl_mock import mavlink_io as mio
+from sitl_mock.disturbance import Disturbance, Gust
+from sitl_mock.flight_stack import FlightStack, Mode, mode_from_px4
+from sitl_mock.params import SIH_PARAMS, Parameters, vehicle_from_values, vehicle_values
+from sitl_mock.plant import Plant
+from sitl_mock.streams import Streams
+from sitl_mock.vehicle import Vehicle
+
+TICK = 0.002
+LOCKSTEP_SPIN = 0.002
+PHYSICS_DT = 0.001
+EARTH_RADIUS = 6371000.0
+MAG_NED = np.array((0.21, 0.015, 0.43))
+COMMAND_FRAMES = (0, 3, 5, 6)
+ID = mio.MSG_IDS
+CMD_ARM, CMD_SET_MODE, CMD_LAND, CMD_TAKEOFF, CMD_RTL = 400, 176, 21, 22, 20
+CMD_SET_INTERVAL, CMD_GET_INTERVAL, CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES = 511, 510, 512, 520
+LANDED_NAMES = {1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+
+
+@dataclass
+class Options:
+    """Everything the CLI configures; see sitl_mock.cli for meanings."""
+
+    instance: int = 0
+    gcs_port: int | None = None
+    gcs_remote_port: int = 14550
+    onboard_port: int | None = None
+    onboard_remote_port: int | None = None
+    remote_host: str = "127.0.0.1"
+    bind_host: str = "0.0.0.0"
+    vehicle: Vehicle = field(default_factory=Vehicle)
+    disturbance: str = "paper"
+    speed: float = 1.0
+    lockstep: bool = False
+    lockstep_period: float = 0.01
+    lockstep_grace: float = 0.05
+    seed: int = 0
+    quiet: bool = False
+    loss_in: float = 0.0
+    loss_out: float = 0.0
+    latency: float = 0.0
+    blackouts: tuple[tuple[float, float], ...] = ()
+    mass_changes: tuple[tuple[float, float], ...] = ()
+    gusts: tuple[Gust, ...] = ()
+    boot_checks_time: float = fsm.BOOT_CHECKS_TIME
+    duration: float = math.inf
+
+
+class Telemetry:
+    """Per-tick snapshot of what PX4's estimator would publish (with the vehicle's noise)."""
+
+    def __init__(self):
+        self.q = np.array([1.0, 0.0, 0.0, 0.0])
+        self.euler = np.zeros(3)
+        self.omega = np.zeros(3)
+        self.pos = np.zeros(3)
+        self.vel = np.zeros(3)
+        self.accel_body = np.zeros(3)
+        self.mag_body = np.zeros(3)
+
+
+class MockServer:
+    """PX4 SITL stand-in: two MAVLink links, a flight stack and the plant."""
+
+    def __init__(self, opt: Options):
+        self.opt = opt
+        i = opt.instance
+        self.vehicle = opt.vehicle
+        disturbance = Disturbance(opt.disturbance, seed=opt.seed)
+        for gust in opt.gusts:
+            disturbance = disturbance.with_gust(gust)
+        self.plant = Plant(self.vehicle, disturbance)
+        self.params = Parameters({**vehicle_values(self.vehicle), "MAV_SYS_ID": i + 1})
+        self._sih_values = {n: self.params[n] for n in SIH_PARAMS}
+        self.fs = FlightStack(self.params, boot_checks_time=opt.boot_checks_time)
+        self.x = self.plant.initial_state()
+        self.fs.home = self.x[1:4].copy()
+        self.k = 0
+        self.t = 0.0
+        self.rotor_cmd = np.zeros(4)
+        self.prev_vel = np.zeros(3)
+        self.rng = np.random.default_rng(opt.seed)
+        self.sysid, self.compid = i + 1, 1
+        fault_rng = np.random.default_rng(opt.seed + 1)
+
+        def faults():
+            return mio.Faults(opt.loss_in, opt.loss_out, opt.latency, tuple(opt.blackouts), fault_rng)
+
+        gcs_port = opt.gcs_port if opt.gcs_port is not None else 18570 + i
+        ob_port = opt.onboard_port if opt.onboard_port is not None else 14580 + i
+        ob_remote = opt.onboard_remote_port if opt.onboard_remote_port is not None else 14540 + i
+        self.links = [
+            mio.Link("gcs", "normal", gcs_port, (opt.remote_host, opt.gcs_remote_port), self.sysid, self.compid,
+                     faults(), opt.bind_host),
+            mio.Link("onboard", "onboard", ob_port, (opt.remote_host, ob_remote), self.sysid, self.compid,
+                     faults(), opt.bind_host),
+        ]
+        self.streams = {link.name: Streams(link.mode) for link in self.links}
+        self.telemetry = Telemetry()
+        self.mass_changes = sorted(opt.mass_changes)
+        self.epoch_us = int(time.time() * 1e6)
+        self.uid = 0x5349544C00000000 + i
+        self.statustext_id = 0
+        self._last_report = None
+        self.running = True
+        self.noise = self.vehicle.sensors
+        self.has_noise = any(v > 0.0 for v in (self.noise.gyro_noise, self.noise.accel_noise,
+                                                self.noise.position_noise, self.noise.velocity_noise,
+                                                self.noise.attitude_noise))
+
+    # ---------------------------------------------------------------- output
+
+    def log(self, text: str) -> None:
+        if not self.opt.quiet:
+            print(f"[sitl_mock t={self.t:9.3f}] {text}", flush=True)
+
+    def _report(self) -> None:
+        fs = self.fs
+        for severity, text in fs.events:
+            self.statustext_id = (self.statustext_id + 1) & 0xFFFF or 1
+            for link in self.links:
+                mio.send_statustext(link, self.t, severity, text, self.statustext_id)
+            self.log(f"STATUSTEXT {text}")
+        fs.events.clear()
+        state = (fs.armed, fs.nav_state, fs.failsafe, fs.landed_state)
+        last = self._last_report
+        if state == last:
+            return
+        if last is None or state[0] != last[0]:
+            self.log("ARMED" if fs.armed else "DISARMED")
+        if last is None or state[1] != last[1]:
+            self.log(f"MODE {fs.nav_state.label} (custom_mode {fs.custom_mode})")
+        if last is not None and state[2] != last[2]:
+            self.log(f"FAILSAFE {'ON -> ' + fs.nav_state.label if fs.failsafe else 'OFF'}")
+        if last is None or state[3] != last[3]:
+            self.log(f"LANDED_STATE {LANDED_NAMES[fs.landed_state]}")
+        self._last_report = state
+
+    def _snapshot(self) -> Telemetry:
+        tm, x, n = self.telemetry, self.x, self.noise
+        q = mrp_to_quat(x[7:10])
+        r = mrp_to_dcm(x[7:10])
+        accel_ned = (x[4:7] - self.prev_vel) / TICK
+        accel_ned[2] -= self.vehicle.body.gravity
+        tm.accel_body = r.T @ accel_ned
+        tm.mag_body = r.T @ MAG_NED
+        tm.omega = x[10:13].copy()
+        tm.pos = x[1:4].copy()
+        tm.vel = x[4:7].copy()
+        if self.has_noise:
+            w = self.rng.standard_normal(15)
+            tm.omega += n.gyro_noise * w[0:3]
+            tm.accel_body += n.accel_noise * w[3:6]
+            tm.pos += n.position_noise * w[6:9]
+            tm.vel += n.velocity_noise * w[9:12]
+            a = n.attitude_noise * w[12:15]
+            q = quat_multiply(q, euler_to_quat(a[0], a[1], a[2]))
+        tm.q = q
+        tm.euler = quat_to_euler(q)
+        return tm
+
+    def _geodetic(self, pos) -> tuple[int, int, float]:
+        p = self.params
+        lat0, lon0 = p["SIH_LOC_LAT0"], p["SIH_LOC_LON0"]
+        lat = lat0 + math.degrees(pos[0] / EARTH_RADIUS)
+        lon = lon0 + math.degrees(pos[1] / (EARTH_RADIUS * math.cos(math.radians(lat0))))
+        return int(round(lat * 1e7)), int(round(lon * 1e7)), p["SIH_LOC_H0"] - pos[2]
+
+    def _send_message(self, link: mio.Link, mid: int, tm: Telemetry) -> bool:
+        """Emit one telemetry message ``mid`` on ``link``; False if the mock has no such stream."""
+        t, fs = self.t, self.fs
+        if mid == ID["HEARTBEAT"]:
+            mio.send_heartbeat(link, t, int(self.params["MAV_TYPE"]), fs.base_mode, fs.custom_mode,
+                               fs.system_status(t))
+        elif mid == ID["ATTITUDE"]:
+            mio.send_attitude(link, t, tm.euler, tm.omega)
+        elif mid == ID["ATTITUDE_QUATERNION"]:
+            mio.send_attitude_quaternion(link, t, tm.q, tm.omega)
+        elif mid == ID["LOCAL_POSITION_NED"]:
+            mio.send_local_position_ned(link, t, tm.pos, tm.vel)
+        elif mid == ID["ODOMETRY"]:
+            n = self.noise
+            mio.send_odometry(link, t, tm.pos, tm.q, tm.vel, tm.omega, max(n.position_noise ** 2, 1e-6),
+                              max(n.velocity_noise ** 2, 1e-6), max(n.attitude_noise ** 2, 1e-6))
+        elif mid == ID["HIGHRES_IMU"]:
+            amsl = self._geodetic(tm.pos)[2]
+            pressure = 1013.25 * (1.0 - 2.25577e-5 * amsl) ** 5.25588
+            mio.send_highres_imu(link, t, tm.accel_body, tm.omega, tm.mag_body, pressure, amsl)
+        elif mid == ID["ATTITUDE_TARGET"]:
+            mio.send_attitude_target(link, t, fs.q_sp, fs.rate_sp if np.all(np.isfinite(fs.rate_sp))
+                                     else np.nan_to_num(fs.rate_sp), fs.thrust_sp)
+        elif mid == ID["EXTENDED_SYS_STATE"]:
+            mio.send_extended_sys_state(link, t, fs.landed_state)
+        elif mid == ID["SYS_STATUS"]:
+            mio.send_sys_status(link, t, fs.can_arm(t), 16200, 100)
+        elif mid == ID["BATTERY_STATUS"]:
+            mio.send_battery_status(link, t, 16200, 100)
+        elif mid == ID["SYSTEM_TIME"]:
+            mio.send_system_time(link, t, self.epoch_us + mio.boot_us(t))
+        elif mid == ID["GLOBAL_POSITION_INT"]:
+            lat, lon, alt = self._geodetic(tm.pos)
+            mio.send_global_position_int(link, t, lat, lon, alt, fs.home[2] - tm.pos[2], tm.vel, tm.euler[2])
+        elif mid == ID["HOME_POSITION"]:
+            lat, lon, alt = self._geodetic(fs.home)
+            mio.send_home_position(link, t, lat, lon, alt, fs.home)
+        elif mid == ID["TIMESYNC"]:
+            mio.send_timesync(link, t, 0, int(round(t * 1e9)))
+        elif mid == ID["VFR_HUD"]:
+            mio.send_vfr_hud(link, t, math.hypot(tm.vel[0], tm.vel[1]), int(math.degrees(tm.euler[2]) % 360),
+                             int(round(100 * fs.thrust_sp)), self._geodetic(tm.pos)[2], -tm.vel[2])
+        elif mid == ID["ALTITUDE"]:
+            mio.send_altitude(link, t, self._geodetic(tm.pos)[2], -tm.pos[2], fs.home[2] - tm.pos[2])
+        elif mid == ID["GPS_RAW_INT"]:
+            lat, lon, alt = self._geodetic(tm.pos)
+            mio.send_gps_raw_int(link, t, lat, lon, alt, tm.vel, tm.euler[2])
+        elif mid == ID["SERVO_OUTPUT_RAW"]:
+            mio.send_servo_output_raw(link, t, self.x[13:17])
+        elif mid == ID["POSITION_TARGET_LOCAL_NED"]:
+            sp = fs.hold_point
+            mio.send_position_target_local_ned(link, t, sp, fs.pos_ctl.velocity_sp, fs.hold_yaw)
+        elif mid == ID["AUTOPILOT_VERSION"]:
+            mio.send_autopilot_version(link, t, self.uid)
+        else:
+            return False
+        return True
+
+    def _emit_telemetry(self) -> None:
+        tm = None
+        for link in self.links:
+            due = self.streams[link.name].due(self.t)
+            if not due:
+                continue
+            if tm is None:
+                tm = self._snapshot()
+            for mid in due:
+                self._send_message(link, mid, tm)
+
+    # ---------------------------------------------------------------- input
+
+    def _for_me(self, target_system: int, target_component: int, allow_broadcast_system: bool = False) -> bool:
+        system_ok = target_system == self.sysid or (allow_broadcast_system and target_system == 0)
+        return system_ok and target_component in (self.compid, 0)
+
+    def _handle(self, link: mio.Link, msg) -> None:
+        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid:
+            return
+        mid = msg.get_msgId()
+        t = self.t
+        if mid == ID["SET_ATTITUDE_TARGET"]:
+            if self._for_me(msg.target_system, msg.target_component, True):
+                thrust_body = getattr(msg, "thrust_body", None)
+                self.fs.attitude_target(t, msg.type_mask, msg.q,
+                                        (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
+                                        msg.thrust, thrust_body)
+        elif mid == ID["SET_POSITION_TARGET_LOCAL_NED"]:
+            if self._for_me(msg.target_system, msg.target_component, True):
+                self.fs.position_target(t, msg.type_mask, msg.coordinate_frame, (msg.x, msg.y, msg.z),
+                                        (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw,
+                                        msg.yaw_rate)
+        elif mid == ID["COMMAND_LONG"]:
+            if self._for_me(msg.target_system, msg.target_component):
+                p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+                self._command(link, msg, msg.command, p, None)
+        elif mid == ID["COMMAND_INT"]:
+            if self._for_me(msg.target_system, msg.target_component):
+                p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+                self._command(link, msg, msg.command, p, msg.frame)
+        elif mid == ID["SET_MODE"]:
+            if msg.target_system == self.sysid:
+                main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
+                result = self._set_mode(msg.base_mode, main, sub)
+                mio.send_command_ack(link, t, CMD_SET_MODE, result, msg.get_srcSystem(), msg.get_srcComponent())
+        elif mid == ID["TIMESYNC"]:
+            if msg.tc1 == 0:
+                mio.send_timesync(link, t, max(1, int(round(t * 1e9))), msg.ts1)
+        elif mid == ID["PARAM_REQUEST_LIST"]:
+            if self._for_me(msg.target_system, msg.target_component):
+                self._send_all_params(link)
+        elif mid == ID["PARAM_REQUEST_READ"]:
+            if self._for_me(msg.target_system, msg.target_component):
+                self._param_read(link, mio.decode_param_id(msg.param_id), msg.param_index)
+        elif mid == ID["PARAM_SET"]:
+            if self._for_me(msg.target_system, msg.target_component):
+                self._param_set(link, mio.decode_param_id(msg.param_id), msg.param_value, msg.param_type)
+
+    def _set_mode(self, base_mode: float, main: float, sub: float) -> int:
+        if not math.isfinite(base_mode) or not int(base_mode) & 1:
+            return fsm.DENIED
+        mode = mode_from_px4(int(main) if math.isfinite(main) else -1, int(sub) if math.isfinite(sub) else 0)
+        return self.fs.command_mode(self.t, mode)
+
+    def _command(self, link: mio.Link, msg, command: int, p, frame: int | None) -> None:
+        t, fs = self.t, self.fs
+        result = fsm.UNSUPPORTED
+        if frame is not None and frame not in COMMAND_FRAMES:
+            result = 9
+        elif command == CMD_ARM:
+            result = fs.command_arm(t, p[0], p[1])
+        elif command == CMD_SET_MODE:
+            result = self._set_mode(p[0], p[1], p[2])
+        elif command == CMD_LAND:
+            result = fs.command_mode(t, Mode.LAND)
+        elif command == CMD_RTL:
+            result = fs.command_mode(t, Mode.RTL)
+        elif command == CMD_TAKEOFF:
+            alt = p[6] if frame is None else float(p[6])
+            result = fs.command_takeoff(t, alt, self.params["SIH_LOC_H0"])
+        elif command == CMD_SET_INTERVAL:
+            msg_id = int(p[0]) if math.isfinite(p[0]) else -1
+            extra_ok = all(v == 0 or not math.isfinite(v) for v in (p[2], p[3])) and (p[6] == 0)
+            ok = extra_ok and math.isfinite(p[1]) and self.streams[link.name].set_interval(msg_id, p[1], t)
+            result = fsm.ACCEPTED if ok else fsm.FAILED
+        elif command == CMD_GET_INTERVAL:
+            msg_id = int(p[0]) if math.isfinite(p[0]) else -1
+            mio.send_message_interval(link, t, msg_id & 0xFFFF, self.streams[link.name].interval_us(msg_id))
+            result = fsm.ACCEPTED
+        elif command in (CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES):
+            msg_id = ID["AUTOPILOT_VERSION"] if command == CMD_REQUEST_CAPABILITIES else (
+                int(p[0]) if math.isfinite(p[0]) else -1)
+            ok = msg_id != ID["HEARTBEAT"] and self._send_message(link, msg_id, self._snapshot())
+            result = fsm.ACCEPTED if ok else fsm.DENIED
+        mio.send_command_ack(link, t, command, result, msg.get_srcSystem(), msg.get_srcComponent())
+        self._report()
+
+    def _send_all_params(self, link: mio.Link) -> None:
+        p, t = self.params, self.t
+        count = len(p.names)
+        mio.send_param_value(link, t, "_HASH_CHECK", p.hash(), 5, count, -1)
+        for index, name in enumerate(p.names):
+            mio.send_param_value(link, t, name, p[name], p.specs[name].kind, count, index)
+
+    def _param_read(self, link: mio.Link, name: str, index: int) -> None:
+        p = self.params
+        if index >= 0:
+            if index >= len(p.names):
+                return
+            name = p.names[index]
+        elif name == "_HASH_CHECK":
+            mio.send_param_value(link, self.t, name, p.hash(), 5, len(p.names), -1)
+            return
+        if name not in p:
+            return
+        mio.send_param_value(link, self.t, name, p[name], p.specs[name].kind, len(p.names), p.index(name))
+
+    def _param_set(self, link: mio.Link, name: str, wire_value: float, kind: int) -> None:
+        p = self.params
+        if name not in p or kind != p.specs[name].kind:
+            return
+        value = mio.float_as_int32(wire_value) if kind == 6 else wire_value
+        p.set(name, value, kind)
+        self._apply_params()
+        for out in self.links:
+            mio.send_param_value(out, self.t, name, p[name], kind, len(p.names), p.index(name))
+
+    def _apply_params(self) -> None:
+        p = self.params
+        sih = {n: p[n] for n in SIH_PARAMS}
+        if sih != self._sih_values:
+            self._sih_values = sih
+            self.vehicle = vehicle_from_values(self.vehicle, sih)
+            self.plant.set_vehicle(self.vehicle)
+        sysid, compid = int(p["MAV_SYS_ID"]), int(p["MAV_COMP_ID"])
+        if (sysid, compid) != (self.sysid, self.compid):
+            self.sysid, self.compid = sysid, compid
+            for link in self.links:
+                link.set_ids(sysid, compid)
+
+    def poll_input(self) -> None:
+        """Handle every datagram waiting on any link (no blocking)."""
+        for link in self.links:
+            for msg in link.receive(self.t):
+                try:
+                    self._handle(link, msg)
+                except Exception as exc:  # a malformed field must never stop the mock
+                    link.counters["malformed"] += 1
+                    if not self.opt.quiet:
+                        print(f"[sitl_mock] dropped {msg.get_type()}: {exc!r}", file=sys.stderr, flush=True)
+        self._report()
+
+    # ---------------------------------------------------------------- clock
+
+    def tick(self) -> None:
+        """Advance the simulation by one control tick and emit what is due."""
+        while self.mass_changes and self.mass_changes[0][0] <= self.t + 1e-9:
+            _, mass = self.mass_changes.pop(0)
+            self.vehicle = self.vehicle.with_mass(mass)
+            self.plant.set_vehicle(self.vehicle)
+            self.log(f"MASS {mass:g} kg")
+        self.rotor_cmd = self.fs.step(self.t, TICK, self.x)
+        self.prev_vel = self.x[4:7].copy()
+        self.x = self.plant.advance(self.x, self.rotor_cmd, PHYSICS_DT, int(round(TICK / PHYSICS_DT)))
+        self.k += 1
+        self.t = self.k * TICK
+        self._report()
+        self._emit_telemetry()
+        for link in self.links:
+            link.flush(self.t)
+
+    def wait(self, timeout: float) -> None:
+        try:
+            select.select(self.links, [], [], max(0.0, timeout))
+        except (InterruptedError, ValueError, OSError):
+            pass
+
+    def run(self) -> None:
+        self._report()
+        if self.opt.lockstep:
+            self._run_lockstep()
+        else:
+            self._run_realtime()
+
+    def _run_realtime(self) -> None:
+        speed = self.opt.speed
+        wall0 = time.monotonic()
+        while self.running and self.t < self.opt.duration:
+            self.poll_input()
+            target = (time.monotonic() - wall0) * speed
+            budget_end = time.monotonic() + 0.005
+            while self.t + TICK <= target + 1e-12 and time.monotonic() < budget_end:
+                self.tick()
+            self.wait((self.t + TICK - (time.monotonic() - wall0) * speed) / speed)
+
+    def _run_lockstep(self) -> None:
+        ticks_per_period = max(1, int(round(self.opt.lockstep_period / TICK)))
+        grace = self.opt.lockstep_grace
+        while self.running and not any(link.counters["datagrams"] for link in self.links):
+            for link in self.links:
+                self._send_message(link, ID["HEARTBEAT"], self.telemetry)
+            self.wait(0.25)
+            self.poll_input()
+        self._emit_telemetry()
+        consumed = sum(link.setpoints_received for link in self.links)
+        while self.running and self.t < self.opt.duration:
+            start = time.monotonic()
+            deadline = start + grace
+            spin_until = start + LOCKSTEP_SPIN
+            while True:
+                self.poll_input()
+                received = sum(link.setpoints_received for link in self.links)
+                now = time.monotonic()
+                if received > consumed or now >= deadline:
+                    break
+                self.wait(0.0 if now < spin_until else deadline - now)
+            consumed = received
+            for _ in range(ticks_per_period):
+                self.tick()
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()

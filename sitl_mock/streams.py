@@ -1,0 +1,84 @@
+"""Per-link message streams: PX4's default rates per link mode and SET_MESSAGE_INTERVAL.
+
+Times are simulation seconds.
+"""
+
+from __future__ import annotations
+
+import math
+
+from sitl_mock.mavlink_io import MSG_IDS
+
+# PX4 mavlink_main.cpp onboard / normal mode defaults [Hz]; the normal-mode entries at 50 Hz
+# are the SITL GCS-link overrides of px4-rc.mavlink.
+ONBOARD_RATES = {
+    "TIMESYNC": 10.0, "HIGHRES_IMU": 50.0, "LOCAL_POSITION_NED": 30.0, "ATTITUDE": 100.0, "ODOMETRY": 30.0,
+    "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 10.0, "GLOBAL_POSITION_INT": 50.0, "EXTENDED_SYS_STATE": 5.0,
+    "SYS_STATUS": 5.0, "SYSTEM_TIME": 1.0, "ALTITUDE": 10.0, "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.5,
+    "POSITION_TARGET_LOCAL_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0, "VFR_HUD": 10.0,
+}
+NORMAL_RATES = {
+    "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 50.0, "LOCAL_POSITION_NED": 50.0,
+    "GLOBAL_POSITION_INT": 50.0, "POSITION_TARGET_LOCAL_NED": 50.0, "SERVO_OUTPUT_RAW": 50.0,
+    "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "GPS_RAW_INT": 5.0, "VFR_HUD": 4.0, "HOME_POSITION": 0.5,
+    "BATTERY_STATUS": 0.5, "ALTITUDE": 1.0, "SYSTEM_TIME": 1.0,
+}
+STREAMABLE = frozenset(MSG_IDS[name] for name in (
+    *ONBOARD_RATES, "GPS_RAW_INT", "HEARTBEAT"))
+HEARTBEAT_ID = MSG_IDS["HEARTBEAT"]
+MAX_RATE_HZ = 1000.0
+
+
+class Streams:
+    """Intervals and next due times of one link's streams (message id -> seconds)."""
+
+    def __init__(self, mode: str, now: float = 0.0):
+        self.defaults = {MSG_IDS[n]: 1.0 / hz for n, hz in (ONBOARD_RATES if mode == "onboard" else NORMAL_RATES).items()}
+        self.defaults[HEARTBEAT_ID] = 1.0
+        self.intervals: dict[int, float] = dict(self.defaults)
+        self.next_due: dict[int, float] = {mid: now for mid in self.intervals}
+        self.earliest = now
+
+    def due(self, now: float) -> list[int]:
+        """Message ids due at ``now``; schedules their next emission."""
+        if now + 1e-9 < self.earliest:
+            return []
+        out = []
+        for mid, t in self.next_due.items():
+            if now + 1e-9 >= t:
+                out.append(mid)
+                interval = self.intervals[mid]
+                t += interval
+                if t < now:
+                    t = now + interval
+                self.next_due[mid] = t
+        self.earliest = min(self.next_due.values(), default=math.inf)
+        return out
+
+    def set_interval(self, msg_id: int, interval_us: float, now: float) -> bool:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: <0 stop, 0 default, >0 interval [us]; False if not streamable."""
+        if msg_id == HEARTBEAT_ID or msg_id not in STREAMABLE:
+            return False
+        if interval_us < 0:
+            self.intervals.pop(msg_id, None)
+            self.next_due.pop(msg_id, None)
+        else:
+            if interval_us == 0:
+                if msg_id not in self.defaults:
+                    self.intervals.pop(msg_id, None)
+                    self.next_due.pop(msg_id, None)
+                    self.earliest = min(self.next_due.values(), default=math.inf)
+                    return True
+                interval = self.defaults[msg_id]
+            else:
+                interval = max(interval_us * 1e-6, 1.0 / MAX_RATE_HZ)
+            self.intervals[msg_id] = interval
+            self.next_due[msg_id] = now + interval if msg_id not in self.next_due else min(
+                self.next_due[msg_id], now + interval)
+        self.earliest = min(self.next_due.values(), default=math.inf)
+        return True
+
+    def interval_us(self, msg_id: int) -> int:
+        """MESSAGE_INTERVAL value: interval [us], -1 if not streaming."""
+        interval = self.intervals.get(msg_id)
+        return -1 if interval is None else int(round(interval * 1e6))

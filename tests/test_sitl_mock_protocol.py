@@ -1,0 +1,136 @@
+"""sitl_mock over real UDP: heartbeat, commands, acks, parameters, message intervals (speed mode)."""
+
+import struct
+import time
+
+import pytest
+from mavlink_helpers import (ACCEPTED, FAILED, HOLD, OFFBOARD, TEMPORARILY_REJECTED, UNSUPPORTED, mock_factory,
+                             px4_main_mode)
+from pymavlink.dialects.v20 import common as mavlink2
+
+__all__ = ["mock_factory"]
+SPEED = "10"
+
+
+@pytest.fixture
+def mock(mock_factory):
+    return mock_factory("--speed", SPEED, "--quiet", instance=3)
+
+
+def test_heartbeat_decodes_to_px4_hold_then_standby(mock):
+    c = mock.connect()
+    hb = c.wait_heartbeat()
+    assert hb.get_srcSystem() == 4 and hb.get_srcComponent() == 1
+    assert (hb.type, hb.autopilot, hb.mavlink_version) == (2, 12, 3)
+    assert hb.base_mode == 29 and hb.custom_mode == HOLD
+    assert px4_main_mode(hb.custom_mode) == (4, 3)
+    ready = c.wait_heartbeat(timeout=10, condition=lambda m: m.system_status == 3)
+    assert ready is not None
+    assert c.recv("SYS_STATUS", 5).onboard_control_sensors_health & mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+
+
+def test_arming_and_mode_acks_show_in_heartbeat(mock):
+    c = mock.connect()
+    c.wait_heartbeat(timeout=10, condition=lambda m: m.system_status == 3)
+    ack = c.set_mode(OFFBOARD)
+    assert ack.result == ACCEPTED and ack.target_system == 1 and ack.target_component == 191
+    hb = c.wait_heartbeat(condition=lambda m: m.custom_mode == OFFBOARD)
+    assert hb.base_mode == 1 and hb.system_status == 0
+    ack = c.command(400, 1)
+    assert ack.result == TEMPORARILY_REJECTED
+    assert c.recv("STATUSTEXT", 2, lambda m: "Arming denied" in m.text) is not None
+    assert c.set_mode(HOLD).result == ACCEPTED
+    assert c.command(400, 1).result == ACCEPTED
+    hb = c.wait_heartbeat(condition=lambda m: m.base_mode & 128)
+    assert hb.base_mode == 157 and hb.custom_mode == HOLD and hb.system_status == 4
+    assert c.set_mode(OFFBOARD).result == TEMPORARILY_REJECTED
+    assert c.command(400, 0).result == ACCEPTED
+    hb = c.wait_heartbeat(condition=lambda m: not m.base_mode & 128)
+    assert hb.base_mode == 29
+    assert c.command(400, 2).result == UNSUPPORTED
+
+
+def test_offboard_accepted_once_streaming_while_armed(mock):
+    c = mock.connect()
+    c.wait_heartbeat(timeout=10, condition=lambda m: m.system_status == 3)
+    assert c.command(400, 1).result == ACCEPTED
+    for _ in range(3):
+        c.rates(thrust=0.05)
+        time.sleep(0.01)
+    assert c.set_mode(OFFBOARD).result == ACCEPTED
+    c.rates(thrust=0.05)
+    hb = c.wait_heartbeat(condition=lambda m: m.custom_mode == OFFBOARD)
+    assert hb.base_mode == 129
+
+
+def test_command_addressing_and_unknown(mock):
+    c = mock.connect()
+    c.wait_heartbeat()
+    assert c.command(31999, 0).result == UNSUPPORTED
+    assert c.command(400, 1, target_system=9, timeout=0.5) is None
+    assert c.command(400, 1, target_component=5, timeout=0.5) is None
+    assert c.command(400, 1, target_system=0, target_component=0, timeout=0.5) is None
+    own = mock.connect("gcs", source_system=4, source_component=1)
+    own.wait_heartbeat()
+    assert own.command(31999, 0, timeout=0.5) is None
+
+
+def test_autopilot_version_and_message_intervals(mock):
+    c = mock.connect()
+    c.wait_heartbeat()
+    c.mav.command_long_send(4, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)
+    first = c.recv(["AUTOPILOT_VERSION", "COMMAND_ACK"], 5, lambda m: m.get_type() != "COMMAND_ACK" or m.command == 512)
+    assert first.get_type() == "AUTOPILOT_VERSION" and first.capabilities == 59647
+    assert c.recv("COMMAND_ACK", 5, lambda m: m.command == 512).result == ACCEPTED
+    assert c.set_interval(0, 10).result == FAILED
+    assert c.set_interval(12345, 10).result == FAILED
+    assert c.set_interval(331, 100).result == ACCEPTED
+    c.mav.command_long_send(4, 1, 510, 0, 331, 0, 0, 0, 0, 0, 0)
+    iv = c.recv("MESSAGE_INTERVAL", 5, lambda m: m.message_id == 331)
+    assert iv.interval_us == 10000
+    assert c.set_interval(331, -1).result == ACCEPTED
+    c.mav.command_long_send(4, 1, 510, 0, 331, 0, 0, 0, 0, 0, 0)
+    assert c.recv("MESSAGE_INTERVAL", 5, lambda m: m.message_id == 331).interval_us == -1
+
+
+def _param(c, name, timeout=3.0):
+    c.mav.param_request_read_send(4, 1, name.encode(), -1)
+    return c.recv("PARAM_VALUE", timeout, lambda m: m.param_id == name)
+
+
+def test_parameters_list_read_set(mock):
+    c = mock.connect()
+    c.wait_heartbeat()
+    c.mav.param_request_list_send(4, 1)
+    first = c.recv("PARAM_VALUE", 5)
+    assert first.param_id == "_HASH_CHECK" and first.param_type == 5
+    names = {}
+    while len(names) < first.param_count:
+        m = c.recv("PARAM_VALUE", 5)
+        assert m is not None, f"only {len(names)} of {first.param_count} parameters"
+        names[m.param_id] = m
+    assert names["COM_OF_LOSS_T"].param_value == pytest.approx(1.0) and names["COM_OF_LOSS_T"].param_type == 9
+    act = names["COM_OBL_RC_ACT"]
+    assert act.param_type == 6 and struct.unpack("<i", struct.pack("<f", act.param_value))[0] == 0
+    sysid = names["MAV_SYS_ID"]
+    assert struct.unpack("<i", struct.pack("<f", sysid.param_value))[0] == 4
+    assert names["MPC_THR_HOVER"].param_value == pytest.approx(1.0 * 9.81 / 20.0, abs=1e-3)
+    c.mav.param_set_send(4, 1, b"COM_OF_LOSS_T", 2.5, 9)
+    assert c.recv("PARAM_VALUE", 3, lambda m: m.param_id == "COM_OF_LOSS_T").param_value == pytest.approx(2.5)
+    assert _param(c, "COM_OF_LOSS_T").param_value == pytest.approx(2.5)
+    wire = struct.unpack("<f", struct.pack("<i", 4))[0]
+    c.mav.param_set_send(4, 1, b"COM_OBL_RC_ACT", wire, 6)
+    v = c.recv("PARAM_VALUE", 3, lambda m: m.param_id == "COM_OBL_RC_ACT")
+    assert struct.unpack("<i", struct.pack("<f", v.param_value))[0] == 4
+    assert _param(c, "NO_SUCH_PARAM", timeout=0.5) is None
+
+
+def test_timesync_reply_in_boot_nanoseconds(mock):
+    c = mock.connect()
+    c.wait_heartbeat()
+    c.mav.timesync_send(0, 123456789)
+    reply = c.recv("TIMESYNC", 5, lambda m: m.ts1 == 123456789)
+    own = c.recv("TIMESYNC", 5, lambda m: m.tc1 == 0)
+    assert reply.tc1 > 0 and own.ts1 > 0
+    att = c.recv("ATTITUDE", 5)
+    assert abs(reply.tc1 * 1e-9 - att.time_boot_ms * 1e-3) < 2.0
