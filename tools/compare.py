@@ -1,0 +1,437 @@
+#!/usr/bin/env python3
+"""Controller bench: every controller on every mission, in-process and over a link, plus robustness sweeps.
+
+    python tools/compare.py [--quick] [--sweep] [--workers N] [--dask ADDRESS] --out DIR
+
+Every case flies the default vehicle with the paper's disturbance and, unless a sweep
+says otherwise, a model of 0.8 x the true mass and inertia for every controller.
+Paths: ``inprocess`` (controller torque straight to the rotors at 250 Hz),
+``link_model`` (in-process model of the MAVLink path: state samples at the link rate
+reach the controller one latency late, possibly lost; its rate command and thrust reach
+the autopilot one latency later, where PX4's rate PID closes torque at 500 Hz) and
+``mavlink`` (the companion against sitl_mock as processes; "unavailable" until both
+are runnable). Writes DIR/results.md, DIR/results.json and PNG plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import math
+import os
+import sys
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+from companion.cascade import CascadeConfig, RateLoop, torque_scale_of  # noqa: E402
+from companion.controllers import CONTROLLERS, make_controller  # noqa: E402
+from companion.mission import load_mission  # noqa: E402
+from companion.mrp import mrp_to_dcm  # noqa: E402
+from companion.msmc import ControlOutput  # noqa: E402
+from simulate import metrics_window  # noqa: E402
+from sitl_mock.disturbance import Disturbance  # noqa: E402
+from sitl_mock.inprocess import fly  # noqa: E402
+from sitl_mock.plant import Plant  # noqa: E402
+from sitl_mock.vehicle import load_vehicle  # noqa: E402
+
+MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
+# Controller label -> (controller name, config table).
+VARIANTS = {name: (name, None) for name in CONTROLLERS}
+VARIANTS["cascade_px4_defaults"] = ("cascade", "cascade_px4_defaults")
+PATHS = ("inprocess", "link_model", "mavlink")
+MODEL_ERROR = -0.2
+FAIL_POSITION_ERROR_M = 0.5
+DIVERGED_POSITION_ERROR_M = 10.0
+IN_PROCESS_RATE_HZ = 250.0
+LINK_MODEL_RATE_HZ = 500.0
+MAVLINK_RATE_HZ = 100.0
+MAVLINK_LATENCY_S = 0.010
+TRACE_RATE_HZ = 50.0
+
+
+@dataclass(frozen=True)
+class Case:
+    """One flight: mission, controller label, path and the conditions it flies in."""
+
+    mission: str
+    controller: str
+    path: str = "inprocess"
+    mass_error: float = MODEL_ERROR          # model mass / true mass - 1
+    inertia_error: float = MODEL_ERROR       # model inertia / true inertia - 1
+    disturbance: str = "paper"
+    disturbance_scale: float = 1.0
+    wind_n: float = 0.0                      # constant force [N] towards north (disturbance "wind")
+    link_rate_hz: float = MAVLINK_RATE_HZ
+    latency_s: float = MAVLINK_LATENCY_S     # one way
+    loss: float = 0.0                        # fraction of state samples lost
+    seed: int = 0
+    sweep: str = ""
+    sweep_value: float = 0.0
+
+
+class LinkModel:
+    """A controller behind a MAVLink-like link with PX4's rate loop on the far side (same interface).
+
+    Every 1/``link_rate`` s the vehicle state is sampled; it reaches the controller
+    ``latency`` s later unless lost (seeded). The controller's rate command omega_c
+    and thrust reach the autopilot ``latency`` s after that and are held until the
+    next arrives; ``rate_loop`` turns omega_c into torque at every call.
+    """
+
+    def __init__(self, controller, rate_loop: RateLoop, link_rate: float, latency: float, loss: float, seed: int):
+        self.controller = controller
+        self.name = controller.name
+        self.rate_loop = rate_loop
+        self.period = 1.0 / link_rate
+        self.latency = latency
+        self.loss = loss
+        self.seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        self.controller.reset()
+        self.rate_loop.reset()
+        self._rng = np.random.default_rng(self.seed)
+        self._next_sample = 0.0
+        self._states: deque = deque()
+        self._commands: deque = deque()
+        self._active: ControlOutput | None = None
+
+    def _idle_output(self, t, state, ref) -> ControlOutput:
+        """Zero thrust and rates until the first command arrives (signals shaped as the controller's)."""
+        probe = copy.deepcopy(self.controller).step(t, state, ref)
+        signals = {k: np.zeros_like(v) if k not in ("m_hat", "xi_hat") else v for k, v in probe.signals.items()}
+        return ControlOutput(0.0, np.zeros(3), np.zeros(3), signals, False)
+
+    def step(self, t, state, ref, actuator_saturated=False) -> ControlOutput:
+        eps = 1e-9
+        if t + eps >= self._next_sample:
+            self._next_sample += self.period
+            if self._rng.random() >= self.loss:
+                self._states.append((t + self.latency, dataclasses.replace(state)))
+        while self._states and self._states[0][0] <= t + eps:
+            arrival, sample = self._states.popleft()
+            out = self.controller.step(arrival, sample, ref, actuator_saturated)
+            self._commands.append((arrival + self.latency, out))
+        if self._active is None:
+            self._active = self._idle_output(t, state, ref)
+        while self._commands and self._commands[0][0] <= t + eps:
+            self._active = self._commands.popleft()[1]
+        active = self._active
+        torque = self.rate_loop.torque(t, state.omega, active.omega_c, actuator_saturated)
+        return ControlOutput(active.thrust, torque, active.omega_c, active.signals, active.saturated)
+
+
+def build_case(case: Case):
+    """(mission, controller, plant, controller rate [Hz]) of an in-process or link-model case."""
+    vehicle = load_vehicle("default")
+    mission = load_mission(case.mission)
+    name, table = VARIANTS[case.controller]
+    controller = make_controller(name, mass=vehicle.mass * (1.0 + case.mass_error),
+                                 inertia=vehicle.inertia * (1.0 + case.inertia_error), vehicle=vehicle, table=table)
+    if case.disturbance == "wind":
+        disturbance = Disturbance("wind", wind=(case.wind_n, 0.0, 0.0))
+    else:
+        disturbance = Disturbance(case.disturbance, scale=case.disturbance_scale, seed=case.seed,
+                                  duration=mission.duration + 10.0)
+    plant = Plant(vehicle, disturbance)
+    if case.path == "inprocess":
+        return mission, controller, plant, IN_PROCESS_RATE_HZ
+    r = vehicle.rotors
+    rate_cfg = dataclasses.replace(CascadeConfig(), torque_scale=torque_scale_of(
+        r.thrust_max, r.arm_roll, r.arm_pitch, r.torque_max))
+    linked = LinkModel(controller, RateLoop(rate_cfg), case.link_rate_hz, case.latency_s, case.loss, case.seed)
+    return mission, linked, plant, LINK_MODEL_RATE_HZ
+
+
+def failure_of(rec, metrics: dict) -> str:
+    """'' if the flight passed, else why it failed: divergence, a flip or too large an error."""
+    if not (np.isfinite(rec.position).all() and np.isfinite(rec.sigma).all()) \
+            or rec.position_error.max() > DIVERGED_POSITION_ERROR_M:
+        return "diverged"
+    every = max(1, len(rec.t) // 2000)
+    if any(mrp_to_dcm(s)[2, 2] < 0.0 for s in rec.sigma[::every]):
+        return "flipped"
+    if metrics["max_pos_err_m"] > FAIL_POSITION_ERROR_M:
+        return "error > 0.5 m"
+    return ""
+
+
+def torque_rate_rms(rec, window_start: float) -> float:
+    """RMS of the commanded torque's rate of change [N m/s] from ``window_start`` (chattering)."""
+    rate = np.diff(rec.torque, axis=0) / np.diff(rec.t)[:, None]
+    mask = rec.t[1:] >= window_start
+    return float(np.sqrt(np.mean(np.sum(rate[mask] ** 2, axis=1)))) if mask.any() else float("nan")
+
+
+def _finite_or_none(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def run_case(case: Case) -> dict:
+    """Fly one case; a dict of the case, the figures and a down-sampled error trace."""
+    row = dataclasses.asdict(case)
+    if case.path == "mavlink":
+        return run_mavlink_case(case, row)
+    mission, controller, plant, rate = build_case(case)
+    with np.errstate(all="ignore"):
+        rec = fly(mission, controller, plant, controller_rate=rate)
+        window = metrics_window(mission)
+        metrics = rec.metrics(window)
+        start = metrics["window_start_s"] if metrics["window_start_s"] is not None else float(rec.t[-1])
+        failure = failure_of(rec, metrics)
+        step = max(1, int(round(rate / TRACE_RATE_HZ)))
+        row.update(
+            status="failed" if failure else "ok",
+            failure=failure,
+            settle_time_s=metrics["settle_time_s"],
+            rms_pos_err_m=metrics["rms_pos_err_m"],
+            max_pos_err_m=metrics["max_pos_err_m"],
+            max_att_err_deg=metrics["max_att_err_deg"],
+            thrust_sat_fraction=metrics["thrust_sat_fraction"],
+            torque_sat_fraction=metrics["torque_sat_fraction"],
+            torque_rate_rms=torque_rate_rms(rec, start),
+            m_hat_final=metrics["m_hat_final"],
+            trace_t=rec.t[::step].tolist(),
+            trace_err=rec.position_error[::step].tolist(),
+        )
+    return {k: _finite_or_none(v) for k, v in row.items()}
+
+
+def mavlink_available() -> str:
+    """'' if the companion and the mock can fly a mission over MAVLink here, else why not."""
+    missing = [p for p in ("docs/companion.md", "docs/sitl_mock.md") if not (ROOT / p).exists()]
+    if missing:
+        return "not built yet: " + ", ".join(missing) + " missing"
+    return "lockstep runner not wired yet"
+
+
+def run_mavlink_case(case: Case, row: dict) -> dict:
+    """The MAVLink path (companion and sitl_mock as processes); reports why when unavailable."""
+    reason = mavlink_available()
+    row.update(status="unavailable", failure=reason)
+    return row
+
+
+def comparison_cases(missions, controllers, paths, seed: int) -> list[Case]:
+    return [Case(m, c, p, seed=seed) for m in missions for c in controllers for p in paths]
+
+
+# Sweep name -> (Case field, values, label, unit scale for the plot axis).
+SWEEPS = {
+    "disturbance": ("disturbance_scale", (1, 2, 3, 5, 7, 10, 15, 20, 30, 50), "paper disturbance x", 1.0),
+    "mass_error": ("mass_error", tuple(round(0.1 * k, 1) for k in range(-5, 6)), "model mass error [%]", 100.0),
+    "inertia_error": ("inertia_error", (-0.5, -0.25, 0.0, 0.25, 0.5, 1.0, 2.0), "model inertia error [%]", 100.0),
+    "wind": ("wind_n", (0, 1, 2, 3, 4, 5, 6, 8, 10), "constant wind force [N]", 1.0),
+    "latency_100hz": ("latency_s", tuple(0.01 * k for k in range(9)), "one-way latency at 100 Hz [ms]", 1000.0),
+    "latency_50hz": ("latency_s", tuple(0.02 * k for k in range(5)), "one-way latency at 50 Hz [ms]", 1000.0),
+    "loss": ("loss", (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3), "state samples lost [%]", 100.0),
+}
+
+
+def sweep_cases(mission: str, controllers, seed: int) -> list[Case]:
+    cases = []
+    for sweep, (field, values, _, _) in SWEEPS.items():
+        base = dict(mission=mission, seed=seed, sweep=sweep)
+        if sweep in ("mass_error", "inertia_error"):
+            base.update(mass_error=0.0, inertia_error=0.0)
+        if sweep == "wind":
+            base.update(disturbance="wind")
+        if sweep.startswith("latency") or sweep == "loss":
+            base.update(path="link_model", link_rate_hz=50.0 if sweep.endswith("50hz") else 100.0)
+        for c in controllers:
+            cases += [Case(controller=c, **{**base, field: float(v)}, sweep_value=float(v)) for v in values]
+    return cases
+
+
+def run_all(cases: list[Case], workers: int, dask_address: str | None = None) -> list[dict]:
+    """Results in the order of ``cases``, from worker processes or a dask.distributed cluster."""
+    if dask_address:
+        from distributed import Client
+        with Client(dask_address) as client:
+            for module in ("tools/simulate.py", "tools/compare.py"):
+                client.upload_file(str(ROOT / module))
+            import compare
+            return client.gather(client.map(compare.run_case, cases, pure=False))
+    if workers <= 1 or len(cases) <= 1:
+        return [run_case(c) for c in cases]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(run_case, cases, chunksize=1))
+
+
+def breaking_point(rows: list[dict]) -> str:
+    """The smallest swept magnitude that fails, on each side of zero for a signed sweep."""
+    if any(r["sweep_value"] == 0 and r["status"] != "ok" for r in rows):
+        return "fails at 0"
+    sides = (-1, 1) if any(r["sweep_value"] < 0 for r in rows) else (1,)
+    parts = []
+    for side in sides:
+        points = sorted((r for r in rows if side * r["sweep_value"] > 0), key=lambda r: abs(r["sweep_value"]))
+        fails = [r for r in points if r["status"] != "ok"]
+        if fails:
+            parts.append(f"{fails[0]['sweep_value']:+g} ({fails[0]['failure']})" if len(sides) > 1
+                         else f"{fails[0]['sweep_value']:g} ({fails[0]['failure']})")
+        elif points:
+            parts.append(f"none to {points[-1]['sweep_value']:+g}" if len(sides) > 1
+                         else f"none to {points[-1]['sweep_value']:g}")
+    return "; ".join(parts)
+
+
+def _fmt(value, scale=1.0, digits=2):
+    return "-" if value is None else f"{value * scale:.{digits}f}"
+
+
+def results_markdown(rows: list[dict], sweep_rows: list[dict], title: str) -> str:
+    lines = [f"# {title}", "",
+             "Default vehicle (1 kg, SIH quad), paper disturbance (eq. 37-38), every controller's model mass and "
+             "inertia 0.8 x truth. Errors from the settle time (paper_stabilize) or from 5 s (others). "
+             "Settle: last entry into the 5 cm band. Torque rate: RMS of d(tau)/dt, N m/s (chattering). "
+             "Failure: max error > 0.5 m, a flip (tilt > 90 deg) or divergence (error > 10 m).", "",
+             "| mission | controller | path | status | settle [s] | RMS err [cm] | max err [cm] | max att err [deg] "
+             "| thrust sat [%] | torque sat [%] | torque rate [N m/s] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["status"] == "unavailable":
+            lines.append(f"| {r['mission']} | {r['controller']} | {r['path']} | unavailable: {r['failure']} "
+                         "| - | - | - | - | - | - | - |")
+            continue
+        lines.append(f"| {r['mission']} | {r['controller']} | {r['path']} | {r['status']} "
+                     f"| {_fmt(r['settle_time_s'])} | {_fmt(r['rms_pos_err_m'], 100)} | {_fmt(r['max_pos_err_m'], 100)} "
+                     f"| {_fmt(r['max_att_err_deg'])} | {_fmt(r['thrust_sat_fraction'], 100, 1)} "
+                     f"| {_fmt(r['torque_sat_fraction'], 100, 1)} | {_fmt(r['torque_rate_rms'], 1, 3)} |")
+    if sweep_rows:
+        controllers = list(dict.fromkeys(r["controller"] for r in sweep_rows))
+        lines += ["", f"## Breaking points (mission {sweep_rows[0]['mission']})", "",
+                  "First swept value that fails (first failing value on each side for signed sweeps).", "",
+                  "| sweep | " + " | ".join(controllers) + " |", "|---" * (len(controllers) + 1) + "|"]
+        for sweep, (_, _, label, scale) in SWEEPS.items():
+            cells = []
+            for c in controllers:
+                rows_c = [dict(r, sweep_value=r["sweep_value"] * scale) for r in sweep_rows
+                          if r["sweep"] == sweep and r["controller"] == c]
+                cells.append(breaking_point(rows_c) if rows_c else "-")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _save_log_axes(fig, ax, xlabel: str, ylabel: str, title: str, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_errors(rows: list[dict], out: Path) -> list[Path]:
+    """One PNG per mission and path: the position error of every controller on one axis."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    files = []
+    for mission in dict.fromkeys(r["mission"] for r in rows):
+        for path in dict.fromkeys(r["path"] for r in rows):
+            chosen = [r for r in rows if r["mission"] == mission and r["path"] == path and r.get("trace_t")]
+            if not chosen:
+                continue
+            fig, ax = plt.subplots(figsize=(8, 4))
+            for r in chosen:
+                ax.plot(r["trace_t"], np.array(r["trace_err"]) * 100.0, label=r["controller"], lw=1.0)
+            files.append(_save_log_axes(fig, ax, "t [s]", "position error [cm]",
+                                        f"{mission} ({path}, model 0.8 x truth, paper disturbance)",
+                                        out / f"errors_{mission}_{path}.png"))
+    return files
+
+
+def plot_sweeps(sweep_rows: list[dict], out: Path) -> list[Path]:
+    """One PNG per sweep: max position error against the swept value, failures marked."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    files = []
+    for sweep, (_, _, label, scale) in SWEEPS.items():
+        rows = [r for r in sweep_rows if r["sweep"] == sweep]
+        if not rows:
+            continue
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for c in dict.fromkeys(r["controller"] for r in rows):
+            pts = sorted((r for r in rows if r["controller"] == c), key=lambda r: r["sweep_value"])
+            x = np.array([r["sweep_value"] * scale for r in pts])
+            y = np.array([min(r["max_pos_err_m"] if r["max_pos_err_m"] is not None else np.inf,
+                              DIVERGED_POSITION_ERROR_M) * 100.0 for r in pts])
+            line, = ax.plot(x, y, "o-", label=c, ms=4)
+            failed = np.array([r["status"] != "ok" for r in pts])
+            ax.plot(x[failed], y[failed], "x", color=line.get_color(), ms=9)
+        ax.axhline(FAIL_POSITION_ERROR_M * 100.0, color="k", ls=":", lw=0.8)
+        files.append(_save_log_axes(fig, ax, label, "max position error [cm] (x: failed)",
+                                    f"sweep: {sweep} ({rows[0]['mission']})", out / f"sweep_{sweep}.png"))
+    return files
+
+
+def without_traces(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if not k.startswith("trace_")} for r in rows]
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--quick", action="store_true", help="in-process path only")
+    p.add_argument("--sweep", action="store_true", help="also run the robustness sweeps")
+    p.add_argument("--sweep-mission", default="circle", help="mission of the sweeps (default circle)")
+    p.add_argument("--missions", default=",".join(MISSIONS), help="comma-separated mission names")
+    p.add_argument("--controllers", default="msmc,cascade,geometric",
+                   help=f"comma-separated, of {', '.join(VARIANTS)}")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
+    p.add_argument("--dask", metavar="ADDRESS", default=None, help="run the cases on a dask.distributed scheduler")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-plots", action="store_true")
+    args = p.parse_args(argv)
+    args.missions = [m for m in args.missions.split(",") if m]
+    args.controllers = [c for c in args.controllers.split(",") if c]
+    unknown = [c for c in args.controllers if c not in VARIANTS]
+    if unknown:
+        p.error(f"unknown controller {unknown[0]!r} (known: {', '.join(VARIANTS)})")
+    if args.workers < 1:
+        p.error("--workers must be at least 1")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = ("inprocess",) if args.quick else PATHS
+    cases = comparison_cases(args.missions, args.controllers, paths, args.seed)
+    n_compare = len(cases)
+    if args.sweep:
+        cases += sweep_cases(args.sweep_mission, args.controllers, args.seed)
+    rows = run_all(cases, args.workers, args.dask)
+    compare_rows, sweep_rows = rows[:n_compare], rows[n_compare:]
+    (out / "results.json").write_text(json.dumps(without_traces(rows), indent=1) + "\n")
+    title = "Controller comparison" + (" (quick: in-process only)" if args.quick else "")
+    (out / "results.md").write_text(results_markdown(compare_rows, sweep_rows, title))
+    if not args.no_plots:
+        plot_errors(compare_rows, out)
+        plot_sweeps(sweep_rows, out)
+    print(f"{len(rows)} cases; wrote {out}/results.md, results.json" + ("" if args.no_plots else " and plots"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
