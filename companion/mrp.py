@@ -284,3 +284,13 @@ def yaw_of_dcm(r):
 def tilt_of_dcm(r):
     """Angle [rad] between the body z axis and the NED down axis."""
     return np.arccos(min(1.0, max(-1.0, r[2, 2])))
+
+
+@njit(cache=True)
+def mrp_integrate(sigma, omega, dt):
+    """Attitude after turning at constant body rate omega [rad/s] for dt [s] (exact exponential map)."""
+    rate = np.sqrt(omega[0] * omega[0] + omega[1] * omega[1] + omega[2] * omega[2])
+    if rate * dt < 1e-12:
+        return sigma.copy()
+    step = omega * (np.tan(0.25 * rate * dt) / rate)
+    return mrp_compose(sigma, step)
