@@ -88,6 +88,7 @@ class Companion:
         self._requested_attitude_position = source == "attitude_position"
         self._telemetry_requested_at = math.inf
         self._pending_timesync: set[int] = set()
+        self._chunks: dict[int, str] = {}
 
     # -- output ----------------------------------------------------------------------------
     def say(self, text: str, log: bool = True) -> None:
@@ -123,8 +124,19 @@ class Companion:
             self.tlog.close()
         return code
 
+    def _warm_up(self) -> None:
+        """Compile and exercise the control path once so that the first real step does not wait for numba."""
+        from companion.state import VehicleState
+        ref = self.flight.trajectory.sample(0.0)
+        probe = VehicleState(ref.position.copy(), np.zeros(3), np.zeros(3), np.zeros(3))
+        self.controller.step(0.0, probe, ref)
+        self.controller.step(0.01, probe, ref)
+        self.controller.reset()
+        self.cfg.thrust_model.to_normalised(10.0)
+
     def _run(self) -> int:
         self.say(f"log: {self.log_path}", log=False)
+        self._warm_up()
         if not self._wait_heartbeat():
             return EXIT_ABORTED
         self._request_telemetry(time.monotonic())
@@ -145,6 +157,7 @@ class Companion:
         now = time.monotonic()
         self.flight.last_state_wall = now
         self._handle(self.flight.start(now), now)
+        self._cpu_start, self._wall_start = time.process_time(), time.monotonic()
         code = self._loop()
         self._summary()
         return code
@@ -301,11 +314,24 @@ class Companion:
                 self.timesync.on_reply(msg.tc1, msg.ts1, time.monotonic_ns())
         elif kind == "STATUSTEXT":
             if from_autopilot:
-                self.say(f"PX4: {msg.text.strip()}", log=False)
+                text = self._statustext(msg)
+                if text is not None:
+                    self.say(f"PX4: {text.strip()}", log=False)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             if msg.target_system == self.link.source[0] and msg.target_component == self.link.source[1]:
                 self.link.send_command_ack(msg.command, system.MAV_RESULT_UNSUPPORTED, src_sys, src_comp)
         return False
+
+    def _statustext(self, msg) -> str | None:
+        """The whole text of a STATUSTEXT, joining 50-character chunks with the same id."""
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode("utf-8", "replace")
+        chunk_id = getattr(msg, "id", 0)
+        if not chunk_id:
+            return text
+        self._chunks[chunk_id] = self._chunks.get(chunk_id, "") + text
+        if len(msg.text) >= 50:
+            return None
+        return self._chunks.pop(chunk_id)
 
     def _maybe_fall_back_telemetry(self, now: float) -> None:
         if (self.cfg.telemetry.source == "auto" and not self._requested_attitude_position
@@ -453,6 +479,9 @@ class Companion:
         if self.timesync.rtt_ns is not None:
             lines.append(f"  timesync: offset {self.timesync.offset_ns * 1e-9:.6f} s, "
                          f"round trip {self.timesync.rtt_ns * 1e-6:.3f} ms")
+        wall = time.monotonic() - self._wall_start
+        cpu = time.process_time() - self._cpu_start
+        lines.append(f"  cpu {cpu:.2f} s in {wall:.2f} s of flight ({100 * cpu / max(wall, 1e-9):.1f} % of one core)")
         lines.append(f"  m_hat final {self.controller.m_hat:.4f} kg; result: {self.flight.reason or 'completed'}")
         lines.append(f"  log: {self.log_path}")
         for line in lines:

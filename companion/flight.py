@@ -87,6 +87,8 @@ class FlightSequence:
         self._phase_start_t = 0.0
         self._stream_start_t: float | None = None
         self._command_wall = 0.0
+        self._command_t = -math.inf
+        self._first_command_t = -math.inf
         self._first_command_wall = 0.0
         self._attempts = 0
         self._abort_mode: str | None = None
@@ -111,8 +113,10 @@ class FlightSequence:
 
     def _command(self, name: str, now: float, actions: list, first: bool = True) -> None:
         self._command_wall = now
+        self._command_t = self.t_last
         if first:
             self._first_command_wall = now
+            self._first_command_t = self.t_last
             self._attempts = 0
         self._attempts += 1
         actions.append(Action("command", name))
@@ -200,7 +204,7 @@ class FlightSequence:
         self._abort_mode = mode
         self._abort_wait_disarm = wait_disarm
         self._abort_deadline = now + (self.cfg.flight.abort_timeout if wait_disarm
-                                      else 3 * self.cfg.flight.mode_timeout)
+                                      else max(3 * self.cfg.flight.mode_timeout, 10.0))
         self.phase = "aborting"
         self._command(mode.lower(), now, actions)
         return actions
@@ -273,8 +277,13 @@ class FlightSequence:
                 self._command("offboard", now, actions)
         elif self.phase in FLYING:
             self._supervise(t, state, now, actions)
+        elif self.phase in ("offboard_requested", "arming", "disarming"):
+            if t - self._command_t >= self.cfg.flight.mode_timeout:
+                self._retry(now, actions)
         elif self.phase == "landed":
-            if t - self._phase_start_t >= self.cfg.flight.thrust_cut:
+            since = t - self._phase_start_t
+            ground_known = self.status.landed_state == LANDED_STATE_ON_GROUND or self.status.landed_state == 0
+            if since >= self.cfg.flight.thrust_cut and (ground_known or since >= self.cfg.flight.thrust_cut + 3.0):
                 self.phase = "disarming"
                 self._command("disarm", now, actions)
         return actions
@@ -331,22 +340,25 @@ class FlightSequence:
                     return self._finish(1, why, actions)
                 mode = "HOLD" if self.height() > fl.low_altitude else "LAND"
                 return self._abort_to_px4(mode, why, now, actions)
-        if self.phase == "waiting" and self.last_state_wall is None:
-            return actions
         if now - self._command_wall < fl.mode_timeout:
             return actions
+        return self._retry(now, actions)
+
+    def _retry(self, now: float, actions: list) -> list:
+        """Re-issue a mode/arm/disarm request that the heartbeat has not confirmed yet."""
+        fl, st = self.cfg.flight, self.status
         if self.phase == "offboard_requested":
             if self._attempts >= 3:
                 actions.append(Action("say", "PX4 did not switch to OFFBOARD"))
                 return self._finish(1, "OFFBOARD refused", actions)
             self._command("offboard", now, actions, first=False)
         elif self.phase == "arming":
-            if now - self._first_command_wall > fl.arm_timeout:
+            if max(now - self._first_command_wall, self.t_last - self._first_command_t) > fl.arm_timeout:
                 actions.append(Action("say", f"PX4 did not arm within {fl.arm_timeout:g} s"))
                 return self._finish(1, "arming refused", actions)
             self._command("arm", now, actions, first=False)
         elif self.phase == "disarming":
-            if now - self._first_command_wall > fl.disarm_timeout:
+            if max(now - self._first_command_wall, self.t_last - self._first_command_t) > fl.disarm_timeout:
                 actions.append(Action("say", "PX4 did not disarm; it will disarm itself on the ground"))
                 return self._finish(1, "disarm not confirmed", actions)
             self._command("disarm", now, actions, first=False)

@@ -38,6 +38,7 @@ from companion.controllers import CONTROLLERS, make_controller  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.mrp import mrp_to_dcm  # noqa: E402
 from companion.msmc import ControlOutput  # noqa: E402
+from companion.predictor import StatePredictor  # noqa: E402
 from simulate import metrics_window  # noqa: E402
 from sitl_mock.disturbance import Disturbance  # noqa: E402
 from sitl_mock.inprocess import fly  # noqa: E402
@@ -74,6 +75,7 @@ class Case:
     link_rate_hz: float = MAVLINK_RATE_HZ
     latency_s: float = MAVLINK_LATENCY_S     # one way
     loss: float = 0.0                        # fraction of state samples lost
+    compensate_latency: bool = True          # link model: predict the state over the latency
     seed: int = 0
     sweep: str = ""
     sweep_value: float = 0.0
@@ -88,8 +90,12 @@ class LinkModel:
     next arrives; ``rate_loop`` turns omega_c into torque at every call.
     """
 
-    def __init__(self, controller, rate_loop: RateLoop, link_rate: float, latency: float, loss: float, seed: int):
+    def __init__(self, controller, rate_loop: RateLoop, link_rate: float, latency: float, loss: float, seed: int,
+                 reference=None, gravity: float = 9.81):
         self.controller = controller
+        self.reference = reference
+        self.compensate = reference is not None
+        self.controller_gravity = gravity
         self.name = controller.name
         self.rate_loop = rate_loop
         self.period = 1.0 / link_rate
@@ -106,6 +112,12 @@ class LinkModel:
         self._states: deque = deque()
         self._commands: deque = deque()
         self._active: ControlOutput | None = None
+        self._predictor = StatePredictor(self.controller_gravity)
+
+    def controller_mass(self) -> float:
+        """The mass [kg] the controller currently believes in (its estimate, or its model)."""
+        m_hat = getattr(self.controller, "m_hat", None)
+        return float(m_hat) if m_hat is not None else float(self.controller.config.mass)
 
     def _idle_output(self, t, state, ref) -> ControlOutput:
         """Zero thrust and rates until the first command arrives (signals shaped as the controller's)."""
@@ -118,11 +130,17 @@ class LinkModel:
         if t + eps >= self._next_sample:
             self._next_sample += self.period
             if self._rng.random() >= self.loss:
-                self._states.append((t + self.latency, dataclasses.replace(state)))
+                self._states.append((t + self.latency, t, dataclasses.replace(state)))
         while self._states and self._states[0][0] <= t + eps:
-            arrival, sample = self._states.popleft()
-            out = self.controller.step(arrival, sample, ref, actuator_saturated)
-            self._commands.append((arrival + self.latency, out))
+            arrival, sampled, sample = self._states.popleft()
+            effective = arrival + self.latency
+            if self.compensate:
+                sample = self._predictor.predict(sample, sampled, effective, self.controller_mass())
+                out = self.controller.step(effective, sample, self.reference(effective), actuator_saturated)
+                self._predictor.record(effective, out.omega_c, out.thrust)
+            else:
+                out = self.controller.step(arrival, sample, ref, actuator_saturated)
+            self._commands.append((effective, out))
         if self._active is None:
             self._active = self._idle_output(t, state, ref)
         while self._commands and self._commands[0][0] <= t + eps:
@@ -150,7 +168,9 @@ def build_case(case: Case):
     r = vehicle.rotors
     rate_cfg = dataclasses.replace(CascadeConfig(), torque_scale=torque_scale_of(
         r.thrust_max, r.arm_roll, r.arm_pitch, r.torque_max))
-    linked = LinkModel(controller, RateLoop(rate_cfg), case.link_rate_hz, case.latency_s, case.loss, case.seed)
+    linked = LinkModel(controller, RateLoop(rate_cfg), case.link_rate_hz, case.latency_s, case.loss, case.seed,
+                       reference=mission.trajectory.sample if case.compensate_latency else None,
+                       gravity=vehicle.body.gravity)
     return mission, linked, plant, LINK_MODEL_RATE_HZ
 
 
@@ -236,7 +256,9 @@ SWEEPS = {
     "inertia_error": ("inertia_error", (-0.5, -0.25, 0.0, 0.25, 0.5, 1.0, 2.0), "model inertia error [%]", 100.0),
     "wind": ("wind_n", (0, 1, 2, 3, 4, 5, 6, 8, 10), "constant wind force [N]", 1.0),
     "latency_100hz": ("latency_s", tuple(0.01 * k for k in range(9)), "one-way latency at 100 Hz [ms]", 1000.0),
-    "latency_50hz": ("latency_s", tuple(0.02 * k for k in range(5)), "one-way latency at 50 Hz [ms]", 1000.0),
+    "latency_50hz": ("latency_s", tuple(0.01 * k for k in range(9)), "one-way latency at 50 Hz [ms]", 1000.0),
+    "latency_50hz_uncompensated": ("latency_s", tuple(0.01 * k for k in range(9)),
+                                   "one-way latency at 50 Hz, no prediction [ms]", 1000.0),
     "loss": ("loss", (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3), "state samples lost [%]", 100.0),
 }
 
@@ -250,7 +272,8 @@ def sweep_cases(mission: str, controllers, seed: int) -> list[Case]:
         if sweep == "wind":
             base.update(disturbance="wind")
         if sweep.startswith("latency") or sweep == "loss":
-            base.update(path="link_model", link_rate_hz=50.0 if sweep.endswith("50hz") else 100.0)
+            base.update(path="link_model", link_rate_hz=50.0 if "50hz" in sweep else 100.0,
+                        compensate_latency="uncompensated" not in sweep)
         for c in controllers:
             cases += [Case(controller=c, **{**base, field: float(v)}, sweep_value=float(v)) for v in values]
     return cases

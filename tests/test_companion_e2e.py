@@ -1,0 +1,216 @@
+"""End to end: sitl_mock and the companion as subprocesses over UDP loopback, in lockstep.
+
+Bounds: 5 cm RMS position error (the issue's goal) after the climb / after 5 s; faults must end
+with the exit code the issue names and the vehicle in the mode the companion (or the operator)
+chose. Times are simulation times from the logs, never wall-clock thresholds.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "tools"))
+
+from fly_mock import fly  # noqa: E402
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+RMS_BOUND = 0.05
+PARAMETER_ERROR = "mass_initial = 0.8\ninertia_initial = [0.02, 0.02, 0.024]\n"
+
+
+def _config(tmp_path, msmc: str = "", replace: tuple[str, str] | None = None) -> str:
+    """config/companion.toml with extra [msmc] keys and one optional text replacement."""
+    text = (REPO / "config" / "companion.toml").read_text()
+    if msmc:
+        text = text.replace("[msmc]\n", "[msmc]\n" + msmc)
+    if replace is not None:
+        assert replace[0] in text
+        text = text.replace(*replace)
+    path = tmp_path / "companion.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def _wait_for(proc, pattern: str, lines: list, timeout_lines: int = 100000) -> bool:
+    for _ in range(timeout_lines):
+        line = proc.stdout.readline()
+        if not line:
+            return False
+        lines.append(line)
+        if re.search(pattern, line):
+            return True
+    return False
+
+
+def _tlog_messages(path):
+    mlog = mavutil.mavlink_connection(str(path), dialect="common")
+    out = []
+    while True:
+        m = mlog.recv_msg()
+        if m is None:
+            return out
+        if m.get_type() != "BAD_DATA":
+            out.append(m)
+
+
+def _summary_rms(stdout: str) -> dict:
+    return {m.group(1): (float(m.group(2)), float(m.group(3))) for m in
+            re.finditer(r"^\[.*?\]\s+(takeoff|mission|landing)\s+\d+\s+([\d.]+)\s+([\d.]+)$", stdout, re.M)}
+
+
+def test_paper_mission_with_parameter_error(tmp_path):
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "paper"],
+                 ["--config", _config(tmp_path, PARAMETER_ERROR)], log_dir=tmp_path / "logs")
+    assert flight.returncode == 0, flight.stdout + flight.stderr
+    c = flight.load_control(tmp_path / "csv")
+    rms, mx = flight.error_after(6.0)            # the climb lasts 6 s
+    assert rms < RMS_BOUND, (rms, mx)
+    for event in ("connected", "streaming", "offboard", "armed", "takeoff", "mission", "landing", "landed",
+                  "disarmed"):
+        assert f"phase: {event}" in flight.stdout
+    # Ends on the ground and disarmed: last control rows at the take-off height, last heartbeat disarmed.
+    msgs = _tlog_messages(flight.log_path)
+    hb = [m for m in msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+    assert not hb[-1].base_mode & 128
+    assert abs(c["pos_z"][-1] - c["pos_z"][0]) < 0.1
+    # One control row per setpoint sent, and the summary matches the CSV.
+    sent = [m for m in msgs if m.get_type() == "SET_ATTITUDE_TARGET"]
+    assert len(sent) == len(c["time"])
+    assert all(m.type_mask == 128 and m.target_system == 1 and m.target_component == 1 for m in sent)
+    n = int(re.search(r"setpoints sent: (\d+)", flight.stdout).group(1))
+    assert n == len(sent)
+    printed = _summary_rms(flight.stdout)
+    for phase in ("takeoff", "mission", "landing"):
+        e = c["err_norm"][c["phase_name"] == phase]
+        assert printed[phase][0] == pytest.approx(np.sqrt(np.mean(e * e)), abs=1e-4)
+        assert printed[phase][1] == pytest.approx(np.max(e), abs=1e-4)
+    # Thrust in the log is what was sent.
+    assert np.allclose([m.thrust for m in sent], c["thrust"], atol=1e-6)
+
+
+@pytest.mark.parametrize("mission", ["circle", "figure8"])
+def test_trajectories_track_within_5cm(tmp_path, mission):
+    flight = fly(mission, ["--lockstep"], [], log_dir=tmp_path / "logs")
+    assert flight.returncode == 0, flight.stdout + flight.stderr
+    flight.load_control(tmp_path / "csv")
+    rms, mx = flight.error_after(5.0)
+    assert rms < RMS_BOUND, (rms, mx)
+
+
+def test_thrust_scale_25_percent_off(tmp_path):
+    config = _config(tmp_path, replace=("thrust_max = 20.0 ", "thrust_max = 25.0 "))
+    flight = fly("paper_takeoff_hover_land", ["--lockstep"], ["--config", config], log_dir=tmp_path / "logs")
+    assert flight.returncode == 0, flight.stdout + flight.stderr
+    c = flight.load_control(tmp_path / "csv")
+    rms, mx = flight.error_after(6.0)
+    assert rms < RMS_BOUND, (rms, mx)
+    # The mass estimate absorbs the scale: hover needs 0.49 normalised, i.e. m_hat ~ 25/20 kg.
+    hover = (c["phase_name"] == "mission")
+    assert np.nanmean(c["m_hat"][hover]) > 1.1
+
+
+def test_packet_loss_and_latency(tmp_path):
+    nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3"], [], log_dir=tmp_path / "n")
+    nominal.load_control(tmp_path / "ncsv")
+    lossy = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.005", "--seed", "3", "--loss", "0.1",
+                                                  "--latency", "0.01"],
+                [], log_dir=tmp_path / "l", connect="udpout")
+    assert lossy.returncode == 0, lossy.stdout + lossy.stderr
+    lossy.load_control(tmp_path / "lcsv")
+    rms_nominal, _ = nominal.error_after(6.0)
+    rms_lossy, _ = lossy.error_after(6.0)
+    assert rms_lossy < 2.0 * rms_nominal + 0.005, (rms_nominal, rms_lossy)
+
+
+def test_latency_50hz_20ms_circle_stays_stable(tmp_path):
+    flight = fly("circle", ["--lockstep", "--lockstep-period", "0.02", "--latency", "0.02"], ["--rate", "50"],
+                 log_dir=tmp_path / "logs", connect="udpout")
+    assert flight.returncode == 0, flight.stdout + flight.stderr
+    flight.load_control(tmp_path / "csv")
+    rms, mx = flight.error_after(5.0)
+    assert mx < 0.5, (rms, mx)        # bounded: an unstable loop diverges to the geofence/tilt abort
+
+
+def _during_mission(action):
+    def during(proc, ports):
+        lines = []
+        assert _wait_for(proc, r"phase: mission", lines), "".join(lines)
+        action(proc, ports)
+    return during
+
+
+def test_companion_killed_mid_flight_mock_falls_back(tmp_path):
+    def kill(proc, ports):
+        proc.kill()
+        proc.wait()
+        for _ in range(200):                       # the mock runs on alone (grace steps) until it falls back
+            if "Position" in ports["mock_log"].read_text(errors="replace"):
+                break
+            time.sleep(0.05)
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.01"], [],
+                 log_dir=tmp_path / "logs", during=_during_mission(kill))
+    assert flight.returncode == -signal.SIGKILL
+    assert "Failsafe activated" in flight.mock_output and "MODE Position" in flight.mock_output, flight.mock_output
+    assert "DISARMED" not in flight.mock_output.split("Failsafe activated")[1]
+    msgs = _tlog_messages(flight.log_path)               # what the killed process flushed still parses
+    assert any(m.get_type() == "DEBUG_FLOAT_ARRAY" for m in msgs)
+
+
+def test_telemetry_blackout_stops_control_and_commands_hold(tmp_path):
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.01", "--blackout", "12:3"], [], log_dir=tmp_path / "logs")
+    assert flight.returncode == 1, flight.stdout + flight.stderr
+    assert "no fresh telemetry" in flight.stdout and "commanding PX4 HOLD" in flight.stdout
+    msgs = _tlog_messages(flight.log_path)
+    mode_cmds = [i for i, m in enumerate(msgs) if m.get_type() == "COMMAND_LONG" and m.command == 176
+                 and int(m.param2) == 4 and int(m.param3) == 3]
+    assert mode_cmds
+    assert not any(m.get_type() == "SET_ATTITUDE_TARGET" for m in msgs[mode_cmds[0]:])
+    assert "Hold" in flight.mock_output
+
+
+def test_mode_change_by_second_client_yields(tmp_path):
+    def switch(proc, ports):
+        gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{ports['gcs']}", source_system=255,
+                                         source_component=190, dialect="common")
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+        assert hb is not None
+        gcs.mav.command_long_send(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)       # POSCTL
+        gcs.close()
+    flight = fly("paper_takeoff_hover_land", ["--lockstep"], [], log_dir=tmp_path / "logs",
+                 during=_during_mission(switch))
+    assert flight.returncode == 1, flight.stdout + flight.stderr
+    assert "vehicle left OFFBOARD (now POSCTL)" in flight.stdout
+    msgs = _tlog_messages(flight.log_path)
+    first_pos = next(i for i, m in enumerate(msgs) if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
+                     and (m.custom_mode >> 16) & 0xFF == 3)
+    assert not any(m.get_type() == "SET_ATTITUDE_TARGET" for m in msgs[first_pos:])
+    assert not any(m.get_type() == "COMMAND_LONG" and m.command == 176 for m in msgs[first_pos:])
+
+
+def test_sigint_lands_under_control_and_exits_1(tmp_path):
+    flight = fly("circle", ["--lockstep"], [], log_dir=tmp_path / "logs",
+                 during=_during_mission(lambda proc, ports: proc.send_signal(signal.SIGINT)))
+    assert flight.returncode == 1, flight.stdout + flight.stderr
+    assert "landing under control" in flight.stdout and "phase: disarmed" in flight.stdout
+    c = flight.load_control(tmp_path / "csv")
+    assert abs(c["pos_z"][-1] - c["pos_z"][0]) < 0.1
+
+
+def test_bad_config_exit_2_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[geofence]\nmax = [30.0, 30.0, -1.0]\n")
+    flight = fly("paper_takeoff_hover_land", ["--lockstep"], ["--config", str(bad)], log_dir=tmp_path / "logs",
+                 timeout=60)
+    assert flight.returncode == 2
+    assert len(flight.stderr.strip().splitlines()) == 1 and "geofence.min/max" in flight.stderr

@@ -1,0 +1,381 @@
+"""Pure parts of the companion: thrust model, PX4 mode decode, telemetry validation,
+command retries, the flight state machine, configuration errors and the CLI."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import ConfigError
+from companion.flight import PHASES, FlightSequence, mission_trajectory
+from companion.mission import load_mission
+from companion.settings import CompanionConfig, load_settings
+from companion.state import VehicleState
+from companion.system import (AutopilotStatus, CommandSender, Telemetry, TimeSync, decode_px4_mode,
+                              px4_custom_mode)
+from companion.thrust_model import ThrustModel
+from companion.link import mavlink
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# -- thrust model ------------------------------------------------------------------------------
+@pytest.mark.parametrize("model,factor", [("linear", 0.0), ("quadratic", 0.3), ("quadratic", 1.0)])
+def test_thrust_model_round_trip(model, factor):
+    tm = ThrustModel(model, 20.0, factor)
+    for u in np.linspace(0.0, 1.0, 11):
+        assert tm.to_normalised(tm.to_newton(u)) == pytest.approx(u, abs=1e-9)
+    assert tm.to_normalised(-1.0) == 0.0 and tm.to_normalised(1e3) == 1.0
+    assert tm.to_normalised(math.nan) == 0.0
+
+
+def test_linear_hover_is_mg_over_tmax():
+    assert ThrustModel("linear", 20.0).to_normalised(9.81) == pytest.approx(0.4905)
+
+
+# -- PX4 modes (facts section 4 and 11) ----------------------------------------------------------
+@pytest.mark.parametrize("base,custom,name", [
+    (129, 393216, "OFFBOARD"), (145, 393216, "OFFBOARD"), (1, 393216, "OFFBOARD"),
+    (29, 50593792, "HOLD"), (157, 50593792, "HOLD"), (209, 196608, "POSCTL"),
+    (157, 100925440, "AUTO.LAND"), (157, 84148224, "AUTO.RTL"), (157, 33816576, "AUTO.TAKEOFF"),
+    (128, 393216, "UNKNOWN"),
+])
+def test_decode_px4_mode(base, custom, name):
+    assert decode_px4_mode(base, custom)[2] == name
+
+
+def test_custom_mode_values():
+    assert px4_custom_mode(6) == 393216 and px4_custom_mode(4, 3) == 50593792 and px4_custom_mode(4, 6) == 100925440
+
+
+def _heartbeat(base, custom, sysid=1, comp=1):
+    msg = mavlink.MAVLink_heartbeat_message(2, 12, base, custom, 4, 3)
+    msg.pack(mavlink.MAVLink(None, sysid, comp))
+    return msg
+
+
+def test_status_from_offboard_armed_heartbeat():
+    st = AutopilotStatus()
+    st.on_heartbeat(_heartbeat(129, 393216), 0.0)
+    assert st.in_offboard and st.armed and st.mode == "OFFBOARD"
+    st.on_heartbeat(_heartbeat(209, 196608), 1.0)
+    assert not st.in_offboard and st.armed and st.is_mode("POSCTL")
+
+
+# -- telemetry validation ------------------------------------------------------------------------
+def _odometry(t_us, pos=(0.0, 0.0, -1.0), q=(1.0, 0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0),
+              child=1):
+    return mavlink.MAVLink_odometry_message(t_us, 1, child, *pos, q, *vel, *rates, [math.nan] * 21,
+                                            [math.nan] * 21, 0, 0, 0)
+
+
+def test_telemetry_accepts_and_rejects():
+    tm = Telemetry()
+    assert tm.update(_odometry(1_000_000))
+    assert tm.time == pytest.approx(1.0) and tm.state.position[2] == -1.0
+    assert not tm.update(_odometry(1_000_000))                       # not newer
+    assert not tm.update(_odometry(1_010_000, pos=(math.nan, 0, 0)))
+    assert not tm.update(_odometry(1_020_000, q=(0.5, 0.0, 0.0, 0.0)))
+    assert not tm.update(_odometry(1_030_000, vel=(100.0, 0, 0)))
+    assert not tm.update(_odometry(1_040_000, rates=(0, 0, 100.0)))
+    assert tm.rejected_total == 5 and tm.accepted == 1
+    assert tm.update(_odometry(1_050_000, pos=(1.0, 2.0, -3.0)))
+    assert tm.state.position.tolist() == [1.0, 2.0, -3.0]
+
+
+def test_odometry_body_velocity_is_rotated_to_ned():
+    yaw90 = (math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4))
+    tm = Telemetry()
+    assert tm.update(_odometry(1000, q=yaw90, vel=(1.0, 0.0, 0.0), child=12))
+    assert tm.state.velocity == pytest.approx([0.0, 1.0, 0.0], abs=1e-12)
+
+
+def test_timesync_offset_from_best_round_trip():
+    ts = TimeSync()
+    ts.on_reply(tc1=5_000_000_000 + 1_000, ts1=1_000, now_ns=3_000)      # rtt 2000
+    ts.on_reply(tc1=5_000_000_000 + 10_000, ts1=9_000, now_ns=19_000)    # rtt 10000, worse
+    assert ts.rtt_ns == 2000
+    assert ts.offset_ns == 5_000_000_000 + 1_000 - 2_000
+
+
+class _RecordingLink:
+    def __init__(self):
+        self.sent = []
+
+    def send_command_long(self, command, params, confirmation=0):
+        self.sent.append((command, tuple(params), confirmation))
+
+
+def test_command_sender_retries_then_gives_up():
+    link = _RecordingLink()
+    cs = CommandSender(link, timeout=0.5, retries=2)
+    cs.arm(0.0)
+    for now in (0.2, 0.6, 1.2, 1.8):
+        cs.poll(now)
+    assert [s[2] for s in link.sent] == [0, 1, 2]
+    assert cs.results[-1].result is None and not cs.pending
+
+
+def test_command_sender_matches_ack():
+    link = _RecordingLink()
+    cs = CommandSender(link)
+    cs.set_mode("OFFBOARD", 0.0)
+    assert link.sent[0][0] == 176 and link.sent[0][1][:3] == (1.0, 6.0, 0.0)
+    ack = mavlink.MAVLink_command_ack_message(176, 0, 0, 0, 1, 191)
+    assert cs.on_ack(ack).result == 0 and not cs.pending
+
+
+# -- flight state machine --------------------------------------------------------------------------
+class Sim:
+    """Drives FlightSequence with a point-mass vehicle that follows the reference exactly."""
+
+    def __init__(self, mission="paper_takeoff_hover_land", cfg=None, start=(0.5, 0.5, 0.0)):
+        self.cfg = cfg or CompanionConfig()
+        self.status = AutopilotStatus(system=1, component=1, autopilot=12, last_heartbeat=0.0)
+        self.mission = load_mission(mission)
+        self.seq = FlightSequence(self.mission, self.cfg, self.status)
+        self.t = 10.0
+        self.now = 0.0
+        self.pos = np.array(start, dtype=float)
+        self.vel = np.zeros(3)
+        self.actions = []
+        self.follow = True
+
+    def state(self):
+        return VehicleState(self.pos.copy(), self.vel.copy(), np.zeros(3), np.zeros(3))
+
+    def step(self, dt=0.01):
+        self.t += dt
+        self.now += dt
+        self.status.last_heartbeat = self.now
+        if self.seq.setpoint_kind == "control" and self.follow:
+            ref = self.seq.reference(self.t)
+            self.pos, self.vel = ref.position.copy(), ref.velocity.copy()
+        acts = self.seq.on_state(self.t, self.state(), self.now) + self.seq.tick(self.now)
+        self.actions += acts
+        for a in acts:
+            if a.kind == "command":
+                self.apply(a.value)
+        return acts
+
+    def apply(self, name):
+        st = self.status
+        if name == "offboard":
+            st.main_mode, st.sub_mode, st.mode = 6, 0, "OFFBOARD"
+        elif name == "arm":
+            st.armed = True
+        elif name == "disarm":
+            st.armed = False
+        elif name == "hold":
+            st.main_mode, st.sub_mode, st.mode = 4, 3, "HOLD"
+        elif name == "land":
+            st.main_mode, st.sub_mode, st.mode = 4, 6, "AUTO.LAND"
+        self.actions += self.seq.on_heartbeat(self.now)
+
+    def events(self):
+        return [a.value for a in self.actions if a.kind == "event"]
+
+    def run_until_done(self, limit=200.0):
+        self.step()
+        self.actions += self.seq.start(self.now)
+        while self.seq.exit_code is None and self.t < limit:
+            self.step()
+        return self.seq.exit_code
+
+
+def test_nominal_sequence_completes_with_exit_0():
+    sim = Sim()
+    assert sim.run_until_done() == 0
+    assert sim.events() == ["streaming", "offboard", "armed", "takeoff", "mission", "landing", "landed",
+                            "disarmed"]
+    assert not sim.status.armed and not sim.seq.streaming
+
+
+def test_reference_is_anchored_at_the_vehicle():
+    sim = Sim(start=(3.0, -2.0, 0.1))
+    sim.step()
+    sim.seq.start(sim.now)
+    while sim.seq.phase != "takeoff":
+        sim.step()
+    ref0 = sim.seq.reference(sim.t)
+    mission = sim.mission
+    expected = mission.trajectory.sample(0.0).position + np.array([3.0, -2.0, 0.1]) - mission.start
+    expected[2] = 0.1
+    assert ref0.position == pytest.approx(expected)
+    assert sim.seq.ground_z == pytest.approx(0.1)
+
+
+def test_streams_before_requesting_offboard():
+    sim = Sim()
+    sim.step()
+    sim.seq.start(sim.now)
+    t_start = sim.t
+    while not any(a.kind == "command" and a.value == "offboard" for a in sim.actions):
+        assert sim.seq.streaming
+        sim.step()
+    assert sim.t - t_start >= sim.cfg.flight.stream_before - 1e-9
+
+
+def test_mission_without_landing_gets_one(tmp_path):
+    path = tmp_path / "hover.toml"
+    path.write_text('name = "hover"\n[[segments]]\ntype = "takeoff"\nheight = 3.0\nduration = 4.0\n'
+                    '[[segments]]\ntype = "hover"\nduration = 2.0\n')
+    mission = load_mission(path)
+    traj = mission_trajectory(mission, 1.0)
+    assert traj.phase_at(traj.duration - 1.0) == "landed"
+    assert traj.sample(traj.duration).position[2] == pytest.approx(0.0)
+    sim = Sim(mission=str(path), start=(0.0, 0.0, 0.0))
+    assert sim.run_until_done() == 0
+
+
+def test_override_yields_and_exits_1():
+    sim = Sim()
+    sim.step()
+    sim.seq.start(sim.now)
+    while sim.seq.phase != "mission":
+        sim.step()
+    sim.status.main_mode, sim.status.mode = 3, "POSCTL"
+    acts = sim.seq.on_heartbeat(sim.now)
+    assert sim.seq.exit_code == 1 and not sim.seq.streaming
+    assert not any(a.kind == "command" for a in acts)
+
+
+def test_stale_telemetry_commands_hold_high_and_land_low():
+    for height, expected in ((4.0, "hold"), (0.3, "land")):
+        sim = Sim()
+        sim.step()
+        sim.seq.start(sim.now)
+        while sim.seq.height() < height:
+            sim.step()
+        acts = sim.seq.tick(sim.now + sim.cfg.telemetry.stale_timeout + 0.01)
+        assert not sim.seq.streaming and sim.seq.phase == "aborting"
+        assert [a.value for a in acts if a.kind == "command"] == [expected]
+        sim.apply(expected)
+        assert sim.seq.exit_code == 1
+
+
+def test_geofence_lands_under_control():
+    sim = Sim()
+    sim.step()
+    sim.seq.start(sim.now)
+    while sim.seq.phase != "mission":
+        sim.step()
+    sim.follow = False
+    sim.pos = sim.pos + np.array([40.0, 0.0, 0.0])
+    sim.step()
+    assert sim.seq.phase == "landing" and sim.seq.streaming
+    sim.follow = True
+    while sim.seq.exit_code is None:
+        sim.step()
+    assert sim.seq.exit_code == 1 and sim.events()[-2:] == ["landed", "disarmed"]
+
+
+def test_first_interrupt_lands_second_commands_px4_land():
+    sim = Sim()
+    sim.step()
+    sim.seq.start(sim.now)
+    while sim.seq.phase != "mission":
+        sim.step()
+    height = sim.seq.height()
+    acts = sim.seq.interrupt(sim.now)
+    assert sim.seq.phase == "landing" and sim.seq.streaming and not any(a.kind == "command" for a in acts)
+    sim.step()
+    assert sim.seq.reference(sim.t).position[2] == pytest.approx(-height, abs=0.01)
+    acts = sim.seq.interrupt(sim.now)
+    assert [a.value for a in acts if a.kind == "command"] == ["land"]
+    assert sim.seq.exit_code == 1 and not sim.seq.streaming
+
+
+def test_interrupt_then_landing_ends_with_exit_1():
+    sim = Sim()
+    sim.step()
+    sim.seq.start(sim.now)
+    while sim.seq.phase != "mission":
+        sim.step()
+    sim.seq.interrupt(sim.now)
+    while sim.seq.exit_code is None:
+        sim.step()
+    assert sim.seq.exit_code == 1 and not sim.status.armed
+
+
+def test_unexpected_disarm_in_flight_exits_1():
+    sim = Sim()
+    sim.step()
+    sim.seq.start(sim.now)
+    while sim.seq.phase != "takeoff":
+        sim.step()
+    sim.status.armed = False
+    sim.seq.on_heartbeat(sim.now)
+    assert sim.seq.exit_code == 1
+
+
+def test_arming_refused_gives_up():
+    sim = Sim()
+    sim.apply = lambda name: None if name == "arm" else Sim.apply(sim, name)
+    assert sim.run_until_done(limit=100.0) == 1
+    assert sim.seq.reason == "arming refused" and not sim.seq.streaming
+
+
+def test_tilt_beyond_limit_hands_over_to_px4_land():
+    sim = Sim()
+    sim.step()
+    sim.seq.start(sim.now)
+    while sim.seq.phase != "mission":
+        sim.step()
+    tilted = VehicleState(sim.pos, sim.vel, np.array([math.tan(math.radians(70) / 4), 0.0, 0.0]), np.zeros(3))
+    acts = sim.seq.on_state(sim.t + 0.01, tilted, sim.now)
+    assert [a.value for a in acts if a.kind == "command"] == ["land"] and not sim.seq.streaming
+
+
+def test_phase_names_are_unique():
+    assert len(set(PHASES)) == len(PHASES)
+
+
+# -- configuration errors ----------------------------------------------------------------------------
+@pytest.mark.parametrize("text,needle", [
+    ("[thrust_model]\nthrust_max = -3.0\n", "thrust_model.thrust_max: must be in [0.1, 10000], got -3.0"),
+    ("[limits]\nthrust_min = 0.9\nthrust_max = 0.5\n", "limits.thrust_min"),
+    ("[geofence]\nmin = [1.0, -5.0, -5.0]\n", "geofence.min/max"),
+    ("[telemetry]\nstale_timeout = 'soon'\n", "telemetry.stale_timeout: expected a number in [0.02, 5]"),
+    ("[flight]\nbogus = 1\n", "flight: unknown key 'bogus'"),
+    ("[msmc]\nk1 = 0.0\n", "msmc.k1: must be in [0.01, 50], got 0.0"),
+    ("[msmc]\nderivative_source = 'attitude'\n", "msmc.derivative_source: must be 'thrust_vector'"),
+    ("[thrust_model\n", "invalid TOML"),
+])
+def test_bad_config_one_line_error(tmp_path, text, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_settings(path)
+    message = str(err.value)
+    assert needle in message and str(path) in message and "\n" not in message
+
+
+def test_msmc_overlay_keeps_controller_defaults(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("[msmc]\nmass_initial = 0.8\n")
+    cfg, gains = load_settings(path)
+    assert gains.mass_initial == 0.8 and gains.derivative_source == "thrust_vector"
+    from companion.msmc import load_msmc_config
+    assert gains.k3 == load_msmc_config().k3 and gains.k1 == load_msmc_config().k1
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--connect", "udp:127.0.0.1:14550", "--rate", "500"], "--rate"),
+    (["--rate", "50"], "--connect"),
+    (["--connect", "udp:127.0.0.1:14550", "--sysid", "0"], "--sysid"),
+    (["--connect", "udp:127.0.0.1:14550", "--live-udp", "nohost"], "--live-udp"),
+    (["--connect", "udp:127.0.0.1:14550", "--mission", "no_such_mission"], "no such file"),
+    (["--connect", "udp:127.0.0.1:14550", "--config", "/nonexistent/c.toml"], "no such file"),
+])
+def test_cli_bad_usage_exit_2_one_line(args, needle):
+    proc = subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr
