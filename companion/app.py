@@ -24,6 +24,7 @@ from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, CONTROL_IN
 from companion.link import MAV_COMP_ID_ONBOARD_COMPUTER, MavLink
 from companion.mission import Mission
 from companion.msmc import MsmcConfig, MsmcController
+from companion.predictor import StatePredictor
 from companion.settings import CompanionConfig
 from companion import system
 from companion.system import (AutopilotStatus, CommandSender, Telemetry, TelemetryLimits, TimeSync,
@@ -31,6 +32,7 @@ from companion.system import (AutopilotStatus, CommandSender, Telemetry, Telemet
 
 EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
 LATENCY_SAMPLES = 1 << 16
+MAX_AUTO_HORIZON_S = 0.2   # a longer TIMESYNC round trip is not trusted as latency
 
 
 @dataclass
@@ -60,6 +62,7 @@ class Companion:
         self.gains = gains
         self.mission = mission
         self.controller = MsmcController(gains)
+        self.predictor = StatePredictor()
         self.status = AutopilotStatus()
         self.flight = FlightSequence(mission, cfg, self.status)
         tl = cfg.telemetry
@@ -395,11 +398,14 @@ class Companion:
         omega_c = self.omega_c
         if kind == "control":
             ref = fl.reference(t)
-            out = self.controller.step(t, state, ref, self.saturated)
+            t_effect = t + self.latency_horizon()
+            predicted = self.predictor.predict(state, t, t_effect, self.controller.m_hat)
+            out = self.controller.step(t_effect, predicted, fl.reference(t_effect), self.saturated)
             np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
             raw = self.cfg.thrust_model.to_normalised(out.thrust)
             lim = self.cfg.limits
             thrust = min(max(raw, lim.thrust_min), lim.thrust_max)
+            self.predictor.record(t_effect, omega_c, self.cfg.thrust_model.to_newton(thrust))
             self.saturated = raw >= lim.thrust_max or bool(np.any(np.abs(out.omega_c) > self.rate_max))
             self.last_thrust = thrust
             sig = out.signals
@@ -438,6 +444,15 @@ class Companion:
         self.link.log_debug_float_array(int(t * 1e6), CONTROL_ARRAY_NAME, CONTROL_ARRAY_ID, rec)
         if self._live is not None:
             self._send_live(t, kind)
+
+    def latency_horizon(self) -> float:
+        """Seconds from a state sample to the moment its command acts on the vehicle."""
+        link = self.cfg.link
+        if link.latency_compensation == "fixed":
+            return link.latency_s
+        if link.latency_compensation == "auto" and self.timesync.rtt_ns is not None:
+            return min(self.timesync.rtt_ns * 1e-9, MAX_AUTO_HORIZON_S)
+        return 0.0
 
     def _send_live(self, t: float, kind: str) -> None:
         rec = self.record

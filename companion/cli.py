@@ -6,6 +6,7 @@ Exit codes: 0 mission completed, 1 aborted safely, 2 bad usage or configuration.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -38,6 +39,18 @@ def _id(text: str) -> int:
     return value
 
 
+def _latency(text: str) -> str:
+    if text in ("auto", "off"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected auto, off or seconds in [0, 0.5], got {text!r}") from None
+    if not 0.0 <= value <= 0.5:
+        raise argparse.ArgumentTypeError(f"expected auto, off or seconds in [0, 0.5], got {text!r}")
+    return text
+
+
 def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -65,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--yes", action="store_true", help="skip the confirmation prompt")
     p.add_argument("--live-udp", type=_host_port, default=None, metavar="HOST:PORT",
                    help="stream control signals as JSON datagrams (PlotJuggler UDP server, port 9870)")
+    p.add_argument("--latency-compensation", type=_latency, default=None, metavar="auto|off|SECONDS",
+                   help="predict the state over the link latency (default: [link] of the config)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
     return p
 
@@ -83,6 +98,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg, gains = load_settings(args.config)
         mission = load_mission(args.mission)
+        if args.latency_compensation is not None:
+            mode = args.latency_compensation
+            link = (dataclasses.replace(cfg.link, latency_compensation=mode) if mode in ("auto", "off") else
+                    dataclasses.replace(cfg.link, latency_compensation="fixed", latency_s=float(mode)))
+            cfg = dataclasses.replace(cfg, link=link)
     except ConfigError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

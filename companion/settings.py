@@ -2,8 +2,7 @@
 
 One file (the default or ``--config FILE``) holds the companion tables below; an
 optional ``[msmc]`` table in it overrides single keys of ``config/controller.toml``'s
-``[msmc]`` for the MAVLink path. ``derivative_source`` is always "thrust_vector"
-there (the attitude source differentiates a measured, delayed attitude).
+``[msmc]`` for the MAVLink path.
 """
 
 from __future__ import annotations
@@ -75,6 +74,9 @@ class Link:
     command_timeout: float = param(0.5, 0.05, 10.0, doc="wait for a COMMAND_ACK before resending, s")
     command_retries: int = param(3, 0, 20)
     timesync_period: float = param(1.0, 0.1, 60.0, doc="TIMESYNC request period, s")
+    latency_compensation: str = param("auto", choices=("auto", "fixed", "off"),
+                                      doc="predict the state over the link: auto = TIMESYNC round trip")
+    latency_s: float = param(0.0, 0.0, 0.5, doc="sample-to-effect delay with 'fixed', s")
 
 
 @dataclass(frozen=True)
@@ -116,10 +118,7 @@ def load_settings(path: str | Path | None = None,
         raise ConfigError(f"{path}: msmc: expected a table, got {overlay!r}")
     companion = config.from_table(CompanionConfig, table, f"{path}:")
     base = config.read_toml(controller_path).get("msmc", {})
-    if overlay.get("derivative_source", "thrust_vector") != "thrust_vector":
-        raise ConfigError(f"{path}: msmc.derivative_source: must be 'thrust_vector' on the MAVLink path, "
-                          f"got {overlay['derivative_source']!r}")
-    merged = {**base, **overlay, "derivative_source": "thrust_vector"}
+    merged = {**base, **overlay}
     where = f"{path}: msmc" if overlay else f"{controller_path}: msmc"
     unknown = sorted(set(overlay) - {f.name for f in dataclasses.fields(MsmcConfig)})
     if unknown:

@@ -33,7 +33,7 @@ def _config(tmp_path, msmc: str = "", replace: tuple[str, str] | None = None) ->
     """config/companion.toml with extra [msmc] keys and one optional text replacement."""
     text = (REPO / "config" / "companion.toml").read_text()
     if msmc:
-        text = text.replace("[msmc]\n", "[msmc]\n" + msmc)
+        text += "\n[msmc]\n" + msmc
     if replace is not None:
         assert replace[0] in text
         text = text.replace(*replace)
@@ -101,7 +101,7 @@ def test_paper_mission_with_parameter_error(tmp_path):
 
 @pytest.mark.parametrize("mission", ["circle", "figure8"])
 def test_trajectories_track_within_5cm(tmp_path, mission):
-    flight = fly(mission, ["--lockstep"], [], log_dir=tmp_path / "logs")
+    flight = fly(mission, ["--lockstep"], ["--config", _config(tmp_path, PARAMETER_ERROR)], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     flight.load_control(tmp_path / "csv")
     rms, mx = flight.error_after(5.0)
@@ -125,7 +125,7 @@ def test_packet_loss_and_latency(tmp_path):
     nominal.load_control(tmp_path / "ncsv")
     lossy = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.005", "--seed", "3", "--loss", "0.1",
                                                   "--latency", "0.01"],
-                [], log_dir=tmp_path / "l", connect="udpout")
+                ["--latency-compensation", "0.02"], log_dir=tmp_path / "l", connect="udpout")
     assert lossy.returncode == 0, lossy.stdout + lossy.stderr
     lossy.load_control(tmp_path / "lcsv")
     rms_nominal, _ = nominal.error_after(6.0)
@@ -133,13 +133,16 @@ def test_packet_loss_and_latency(tmp_path):
     assert rms_lossy < 2.0 * rms_nominal + 0.005, (rms_nominal, rms_lossy)
 
 
-def test_latency_50hz_20ms_circle_stays_stable(tmp_path):
-    flight = fly("circle", ["--lockstep", "--lockstep-period", "0.02", "--latency", "0.02"], ["--rate", "50"],
+@pytest.mark.parametrize("rate, latency", [(50, 0.02), (100, 0.01)])
+def test_circle_survives_link_latency(tmp_path, rate, latency):
+    """The state predictor carries each sample over the round trip (2 x one-way latency)."""
+    flight = fly("circle", ["--lockstep", "--lockstep-period", str(1.0 / rate), "--latency", str(latency)],
+                 ["--rate", str(rate), "--latency-compensation", str(2 * latency)],
                  log_dir=tmp_path / "logs", connect="udpout")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     flight.load_control(tmp_path / "csv")
     rms, mx = flight.error_after(5.0)
-    assert mx < 0.5, (rms, mx)        # bounded: an unstable loop diverges to the geofence/tilt abort
+    assert rms < RMS_BOUND, (rms, mx)
 
 
 def _during_mission(action):

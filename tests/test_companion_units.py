@@ -344,7 +344,9 @@ def test_phase_names_are_unique():
     ("[telemetry]\nstale_timeout = 'soon'\n", "telemetry.stale_timeout: expected a number in [0.02, 5]"),
     ("[flight]\nbogus = 1\n", "flight: unknown key 'bogus'"),
     ("[msmc]\nk1 = 0.0\n", "msmc.k1: must be in [0.01, 50], got 0.0"),
-    ("[msmc]\nderivative_source = 'attitude'\n", "msmc.derivative_source: must be 'thrust_vector'"),
+    ("[msmc]\nderivative_source = 'guess'\n", "msmc.derivative_source: must be one of 'attitude', 'thrust_vector'"),
+    ("[link]\nlatency_compensation = 'maybe'\n", "link.latency_compensation: must be one of 'auto', 'fixed', 'off'"),
+    ("[link]\nlatency_s = 2.0\n", "link.latency_s: must be in [0, 0.5], got 2.0"),
     ("[thrust_model\n", "invalid TOML"),
 ])
 def test_bad_config_one_line_error(tmp_path, text, needle):
@@ -360,7 +362,8 @@ def test_msmc_overlay_keeps_controller_defaults(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text("[msmc]\nmass_initial = 0.8\n")
     cfg, gains = load_settings(path)
-    assert gains.mass_initial == 0.8 and gains.derivative_source == "thrust_vector"
+    from companion.msmc import load_msmc_config
+    assert gains.mass_initial == 0.8 and gains.derivative_source == load_msmc_config().derivative_source
     from companion.msmc import load_msmc_config
     assert gains.k3 == load_msmc_config().k3 and gains.k1 == load_msmc_config().k1
 
