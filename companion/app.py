@@ -201,6 +201,12 @@ class Companion:
             self.commands.set_message_interval(system.MSG_ATTITUDE_QUATERNION, self.opt.rate, now)
             self.commands.set_message_interval(system.MSG_LOCAL_POSITION_NED, self.opt.rate, now)
         self.commands.set_message_interval(system.MSG_EXTENDED_SYS_STATE, 10.0, now)
+        cap = self.cfg.telemetry.other_streams_hz
+        if cap > 0:
+            unused = system.FAST_UNUSED_STREAMS + ((system.MSG_ATTITUDE_QUATERNION,)
+                                                   if self.telemetry.source == "odometry" else ())
+            for message_id in unused:
+                self.commands.set_message_interval(message_id, cap, now)
         self._telemetry_requested_at = now
 
     def _wait_ready(self) -> bool:
@@ -307,7 +313,7 @@ class Companion:
         elif kind == "COMMAND_ACK":
             ours = msg.target_system in (0, self.link.source[0]) and msg.target_component in (0, self.link.source[1])
             if from_autopilot and ours:
-                self.commands.on_ack(msg)
+                self.commands.on_ack(msg, now)
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
                 if from_autopilot:
@@ -398,9 +404,11 @@ class Companion:
         omega_c = self.omega_c
         if kind == "control":
             ref = fl.reference(t)
-            t_effect = t + self.latency_horizon()
+            horizon = self.latency_horizon()
+            t_effect = t + horizon
             predicted = self.predictor.predict(state, t, t_effect, self.controller.m_hat)
-            out = self.controller.step(t_effect, predicted, fl.reference(t_effect), self.saturated)
+            out = self.controller.step(t_effect, predicted, fl.reference(t_effect) if horizon > 0 else ref,
+                                       self.saturated)
             np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
             raw = self.cfg.thrust_model.to_normalised(out.thrust)
             lim = self.cfg.limits

@@ -247,7 +247,8 @@ class FlightSequence:
     def _start_flight(self, actions: list) -> None:
         self.home = self.state.position.copy()
         self.ground_z = float(self.home[2])
-        offset = self.home - np.asarray(self.mission.start, dtype=float)
+        anchor = self.mission.origin if self.mission.origin is not None else self.mission.start
+        offset = self.home - np.asarray(anchor, dtype=float)
         offset[2] = self.home[2] - self.mission.ground_height
         self.trajectory = self.trajectory.translated(offset)
         self.t0 = self.t_last

@@ -105,7 +105,7 @@ SPECS = {cls().type: cls for cls in (HoldSpec, TakeoffSpec, HoverSpec, GotoSpec,
 
 @dataclass
 class Mission:
-    """A named trajectory with the vehicle's simulated start point."""
+    """A named trajectory with the vehicle's simulated start point and the reference's origin."""
 
     name: str
     start: np.ndarray
@@ -113,6 +113,7 @@ class Mission:
     trajectory: Trajectory
     ground_height: float = 0.0
     specs: list = field(default_factory=list)
+    origin: np.ndarray | None = None     # where the reference starts (default: start)
 
     @property
     def duration(self) -> float:
@@ -231,4 +232,4 @@ def load_mission(name_or_path: str | Path) -> Mission:
         specs.append(spec)
     name = str(table.get("name", Path(path).stem))
     trajectory = Trajectory(_build(specs, origin, float(yaw0), float(ground)))
-    return Mission(name, start, float(yaw0), trajectory, float(ground), specs)
+    return Mission(name, start, float(yaw0), trajectory, float(ground), specs, origin)

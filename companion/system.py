@@ -36,6 +36,9 @@ MSG_ODOMETRY = 331
 MSG_ATTITUDE_QUATERNION = 31
 MSG_LOCAL_POSITION_NED = 32
 MSG_EXTENDED_SYS_STATE = 245
+# Streams PX4 sends at 50-100 Hz on an onboard link that the control loop does not use
+# (ATTITUDE, HIGHRES_IMU, GLOBAL_POSITION_INT, ATTITUDE_TARGET, SERVO_OUTPUT_RAW).
+FAST_UNUSED_STREAMS = (30, 105, 33, 83, 36)
 
 PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
                   7: "STABILIZED", 8: "RATTITUDE", 10: "TERMINATION", 11: "ALTITUDE_CRUISE"}
@@ -129,8 +132,10 @@ class CommandResult:
 class CommandSender:
     """COMMAND_LONG with ack matching and retries (timeout and retries per config).
 
-    One command per MAV_CMD id in flight; a new request for the same id replaces it.
-    ``results`` collects every final outcome for the caller to read and clear.
+    One command per MAV_CMD id in flight (an ack names only the id). A new request for the
+    same id replaces it, unless ``queue`` is set: then it waits for the one in flight to end
+    (SET_MESSAGE_INTERVAL for several messages). ``results`` collects every final outcome
+    for the caller to read and clear.
     """
 
     def __init__(self, link, timeout: float = 0.5, retries: int = 3):
@@ -138,22 +143,34 @@ class CommandSender:
         self.timeout = timeout
         self.retries = retries
         self.pending: dict[int, PendingCommand] = {}
+        self.queued: dict[int, list[PendingCommand]] = {}
         self.results: list[CommandResult] = []
 
-    def send(self, name: str, command: int, params: tuple, now: float) -> None:
+    def send(self, name: str, command: int, params: tuple, now: float, queue: bool = False) -> None:
+        if queue and command in self.pending:
+            waiting = [c for c in self.queued.get(command, []) if c.name != name]
+            self.queued[command] = waiting + [PendingCommand(name, command, params, now)]
+            return
         self.pending[command] = PendingCommand(name, command, params, now)
         self.link.send_command_long(command, params, 0)
 
-    def on_ack(self, msg) -> CommandResult | None:
+    def _finish(self, command: int, result: CommandResult, now: float) -> None:
+        del self.pending[command]
+        self.results.append(result)
+        waiting = self.queued.get(command)
+        if waiting:
+            nxt = waiting.pop(0)
+            self.send(nxt.name, command, nxt.params, now)
+
+    def on_ack(self, msg, now: float = 0.0) -> CommandResult | None:
         pending = self.pending.get(msg.command)
         if pending is None:
             return None
         if msg.result == MAV_RESULT_IN_PROGRESS:
             pending.sent_at = math.inf
             return None
-        del self.pending[msg.command]
         result = CommandResult(pending.name, msg.command, msg.result)
-        self.results.append(result)
+        self._finish(msg.command, result, now)
         return result
 
     def poll(self, now: float) -> None:
@@ -161,8 +178,7 @@ class CommandSender:
             if now - pending.sent_at < self.timeout:
                 continue
             if pending.attempts > self.retries:
-                del self.pending[command]
-                self.results.append(CommandResult(pending.name, command, None))
+                self._finish(command, CommandResult(pending.name, command, None), now)
                 continue
             pending.attempts += 1
             pending.sent_at = now
@@ -181,7 +197,7 @@ class CommandSender:
 
     def set_message_interval(self, message_id: int, rate_hz: float, now: float) -> None:
         interval = 1e6 / rate_hz if rate_hz > 0 else -1.0
-        self.send(f"interval {message_id}", MAV_CMD_SET_MESSAGE_INTERVAL, (message_id, interval), now)
+        self.send(f"interval {message_id}", MAV_CMD_SET_MESSAGE_INTERVAL, (message_id, interval), now, queue=True)
 
 
 # -- telemetry ---------------------------------------------------------------------------------

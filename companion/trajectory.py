@@ -9,6 +9,7 @@ and down smoothly, so every derivative the controller needs exists analytically.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -28,21 +29,26 @@ def _rest_to_rest_coeffs(order: int) -> np.ndarray:
     raise ValueError("order must be 5 (minimum jerk) or 7 (minimum snap)")
 
 
-def _poly_derivs(coeffs: np.ndarray, tau: np.ndarray, scale: float) -> np.ndarray:
-    """s and its first four time derivatives, tau = t/T in [0, 1], scale = 1/T; shape (5, n)."""
-    out = np.zeros((DERIVS, tau.size))
+def _derivative_table(coeffs: np.ndarray) -> np.ndarray:
+    """table[k, j]: coefficient of tau^j in the k-th derivative of sum_j coeffs[j] tau^j."""
+    table = np.zeros((DERIVS, coeffs.size))
     c = coeffs.copy()
-    factor = 1.0
     for k in range(DERIVS):
-        out[k] = np.polyval(c[::-1], tau) * factor
-        c = (c * np.arange(c.size))[1:] if c.size > 1 else np.zeros(1)
-        factor *= scale
-    return out
+        table[k, :c.size] = c
+        c = (c * np.arange(c.size))[1:]
+    return table
+
+
+_TABLES = {order: _derivative_table(_rest_to_rest_coeffs(order)) for order in (5, 7)}
+_POWERS = {order: np.arange(order + 1)[:, None] for order in (5, 7)}
+_DERIV_ORDER = np.arange(DERIVS)[:, None]
 
 
 def _smoothstep(tau: np.ndarray, scale: float, order: int = 5) -> np.ndarray:
+    """Rest-to-rest step s(t/T) and its first four time derivatives (scale = 1/T); shape (5, n)."""
     t = np.clip(tau, 0.0, 1.0)
-    d = _poly_derivs(_rest_to_rest_coeffs(order), t, scale)
+    d = _TABLES[order] @ (t[None, :] ** _POWERS[order])
+    d *= scale ** _DERIV_ORDER
     outside = (tau <= 0.0) | (tau >= 1.0)
     d[1:, outside] = 0.0
     return d
@@ -198,9 +204,10 @@ class Trajectory:
         self.segments = list(segments)
         self.starts = np.cumsum([0.0] + [s.duration for s in self.segments[:-1]])
         self.duration = float(self.starts[-1] + self.segments[-1].duration)
+        self._start_list = [float(v) for v in self.starts]
 
     def segment_index(self, t: float) -> int:
-        return int(np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.segments) - 1))
+        return min(max(bisect.bisect_right(self._start_list, t) - 1, 0), len(self.segments) - 1)
 
     def phase_at(self, t: float) -> str:
         return self.segments[self.segment_index(t)].phase
@@ -225,9 +232,15 @@ class Trajectory:
         return pos, yaw
 
     def sample(self, t: float) -> Reference:
-        pos, yaw = self.sample_many(np.array([t]))
-        p = pos[0]
-        return Reference(p[0], p[1], p[2], p[3], p[4], float(yaw[0, 0]), float(yaw[0, 1]), float(yaw[0, 2]))
+        i = self.segment_index(t)
+        seg = self.segments[i]
+        local = t - self.starts[i]
+        p, y = seg.evaluate(np.array([min(max(local, 0.0), seg.duration)]))
+        p = p[:, :, 0]
+        if local > seg.duration:
+            p[1:] = 0.0
+            y[1:] = 0.0
+        return Reference(p[0], p[1], p[2], p[3], p[4], float(y[0, 0]), float(y[1, 0]), float(y[2, 0]))
 
     def translated(self, offset) -> "Trajectory":
         """The same trajectory moved by ``offset`` [m] in NED."""

@@ -130,6 +130,24 @@ def test_command_sender_matches_ack():
     assert cs.on_ack(ack).result == 0 and not cs.pending
 
 
+def test_message_intervals_queue_behind_each_other():
+    """An ack names only the command id: a second SET_MESSAGE_INTERVAL waits for the first."""
+    link = _RecordingLink()
+    cs = CommandSender(link, timeout=0.5, retries=1)
+    cs.set_message_interval(331, 100.0, 0.0)
+    cs.set_message_interval(245, 10.0, 0.0)
+    cs.set_message_interval(30, 10.0, 0.0)
+    assert [s[1][0] for s in link.sent] == [331]
+    cs.on_ack(mavlink.MAVLink_command_ack_message(511, 0, 0, 0, 1, 191), 0.1)
+    assert [s[1][0] for s in link.sent] == [331, 245]
+    for now in (0.7, 1.3):                  # 245 is never acked: one retry, then given up
+        cs.poll(now)
+    assert [s[1][0] for s in link.sent] == [331, 245, 245, 30]
+    assert [r.result for r in cs.results] == [0, None]
+    cs.on_ack(mavlink.MAVLink_command_ack_message(511, 0, 0, 0, 1, 191), 1.4)
+    assert not cs.pending and not cs.queued.get(511)
+
+
 # -- flight state machine --------------------------------------------------------------------------
 class Sim:
     """Drives FlightSequence with a point-mass vehicle that follows the reference exactly."""
@@ -203,10 +221,8 @@ def test_reference_is_anchored_at_the_vehicle():
     while sim.seq.phase != "takeoff":
         sim.step()
     ref0 = sim.seq.reference(sim.t)
-    mission = sim.mission
-    expected = mission.trajectory.sample(0.0).position + np.array([3.0, -2.0, 0.1]) - mission.start
-    expected[2] = 0.1
-    assert ref0.position == pytest.approx(expected)
+    # The reference's origin (not the paper's offset start point) is put under the vehicle.
+    assert ref0.position == pytest.approx([3.0, -2.0, 0.1])
     assert sim.seq.ground_z == pytest.approx(0.1)
 
 

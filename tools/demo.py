@@ -1,0 +1,65 @@
+#!/usr/bin/env python3
+"""Demo flight: start sitl-mock, fly the paper's take-off/hover/landing with the companion, keep log, CSV and plots.
+
+    python tools/demo.py --out demo_output            # real time, about 40 s
+    python tools/demo.py --out demo_output --lockstep # as fast as the two processes go
+
+The companion connects as the README shows: ``companion --connect udp:127.0.0.1:14550``
+(the mock's GCS link). Leaves OUT/logs/*.tlog, OUT/csv/*.csv, OUT/plots/*.png and OUT/sitl_mock.log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tools"))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="demo_output", help="output folder (default demo_output)")
+    p.add_argument("--mission", default="paper_takeoff_hover_land", help="mission name or file")
+    p.add_argument("--lockstep", action="store_true", help="run the simulator in lockstep instead of real time")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    mock_args = ["--lockstep"] if args.lockstep else []
+    with (out / "sitl_mock.log").open("w") as mock_log:
+        mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", *mock_args], cwd=ROOT,
+                                stdout=mock_log, stderr=subprocess.STDOUT)
+        try:
+            time.sleep(0.5)
+            if mock.poll() is not None:
+                print(f"demo: sitl-mock exited at start (see {out / 'sitl_mock.log'}); "
+                      "is another simulator using UDP ports 18570/14580?", file=sys.stderr)
+                return 1
+            print("demo: sitl-mock running; companion --connect udp:127.0.0.1:14550", flush=True)
+            code = subprocess.call([sys.executable, "-m", "companion.cli", "--connect", "udp:127.0.0.1:14550",
+                                    "--mission", args.mission, "--yes", "--log-dir", str(out / "logs")], cwd=ROOT)
+        finally:
+            mock.terminate()
+            try:
+                mock.wait(5)
+            except subprocess.TimeoutExpired:
+                mock.kill()
+    logs = sorted((out / "logs").glob("*.tlog"))
+    if not logs:
+        print("demo: the companion left no log", file=sys.stderr)
+        return 1
+    from log2csv import convert
+    from plot_flight import plot
+    counts = convert(logs[-1], out / "csv")
+    figures = plot(logs[-1], out / "plots")
+    print(f"demo: companion exit code {code}; log {logs[-1]}")
+    print(f"demo: {len(counts)} CSV files in {out / 'csv'} ({counts.get('control.csv', 0)} control rows); "
+          f"{len(figures)} figures in {out / 'plots'}")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
