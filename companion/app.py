@@ -35,11 +35,21 @@ LATENCY_SAMPLES = 1 << 16
 MAX_AUTO_HORIZON_S = 0.2   # a longer TIMESYNC round trip is not trusted as latency
 
 
+def build_controller(name: str, gains: MsmcConfig):
+    """The controller ``name``; baselines take their model mass and inertia from the MSMC's initial values."""
+    if name == "msmc":
+        return MsmcController(gains)
+    from companion.controllers import make_controller
+    return make_controller(name, mass=gains.mass_initial, inertia=gains.inertia_initial,
+                           thrust_max=gains.thrust_max)
+
+
 @dataclass
 class Options:
     """Command-line options of one run."""
 
     connect: str
+    controller: str = "msmc"
     mission_name: str = "paper_takeoff_hover_land"
     rate: float = 100.0
     log_dir: Path = Path("logs")
@@ -61,7 +71,7 @@ class Companion:
         self.cfg = cfg
         self.gains = gains
         self.mission = mission
-        self.controller = MsmcController(gains)
+        self.controller = build_controller(options.controller, gains)
         self.predictor = StatePredictor()
         self.status = AutopilotStatus()
         self.flight = FlightSequence(mission, cfg, self.status)
@@ -136,6 +146,9 @@ class Companion:
         self.controller.step(0.01, probe, ref)
         self.controller.reset()
         self.cfg.thrust_model.to_normalised(10.0)
+        self.predictor.record(0.0, np.zeros(3), 10.0)
+        self.predictor.predict(probe, 0.0, 0.02, 1.0)
+        self.predictor.clear()
 
     def _run(self) -> int:
         self.say(f"log: {self.log_path}", log=False)
@@ -406,7 +419,7 @@ class Companion:
             ref = fl.reference(t)
             horizon = self.latency_horizon()
             t_effect = t + horizon
-            predicted = self.predictor.predict(state, t, t_effect, self.controller.m_hat)
+            predicted = self.predictor.predict(state, t, t_effect, self.model_mass())
             out = self.controller.step(t_effect, predicted, fl.reference(t_effect) if horizon > 0 else ref,
                                        self.saturated)
             np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
@@ -422,15 +435,15 @@ class Companion:
             self.stats.add(fl.phase, self.last_error)
             rec[CONTROL_INDEX["pos_d"]] = ref.position
             rec[CONTROL_INDEX["vel_d"]] = ref.velocity
-            rec[CONTROL_INDEX["sigma_d"]] = sig["sigma_d"]
-            rec[CONTROL_INDEX["s1"]] = sig["s1"]
-            rec[CONTROL_INDEX["s2"]] = sig["s2"]
-            rec[CONTROL_INDEX["s3"]] = sig["s3"]
-            rec[CONTROL_INDEX["s4"]] = sig["s4"]
-            rec[CONTROL_INDEX["m_hat"]] = sig["m_hat"]
-            rec[CONTROL_INDEX["xi_hat"]] = sig["xi_hat"]
+            rec[CONTROL_INDEX["sigma_d"]] = sig.get("sigma_d", math.nan)
+            rec[CONTROL_INDEX["s1"]] = sig.get("s1", math.nan)
+            rec[CONTROL_INDEX["s2"]] = sig.get("s2", math.nan)
+            rec[CONTROL_INDEX["s3"]] = sig.get("s3", math.nan)
+            rec[CONTROL_INDEX["s4"]] = sig.get("s4", math.nan)
+            rec[CONTROL_INDEX["m_hat"]] = sig.get("m_hat", math.nan)
+            rec[CONTROL_INDEX["xi_hat"]] = sig.get("xi_hat", math.nan)
             rec[CONTROL_INDEX["T_d"]] = out.thrust
-            rec[CONTROL_INDEX["omega_d"]] = sig["omega_d"]
+            rec[CONTROL_INDEX["omega_d"]] = sig.get("omega_d", math.nan)
             rec[CONTROL_INDEX["yaw_d"]] = ref.yaw
             rec[CONTROL_INDEX["saturated"]] = float(self.saturated)
         else:
@@ -452,6 +465,11 @@ class Companion:
         self.link.log_debug_float_array(int(t * 1e6), CONTROL_ARRAY_NAME, CONTROL_ARRAY_ID, rec)
         if self._live is not None:
             self._send_live(t, kind)
+
+    def model_mass(self) -> float:
+        """The mass [kg] the controller flies with: its estimate m_hat, or a baseline's model."""
+        m_hat = getattr(self.controller, "m_hat", None)
+        return float(m_hat) if m_hat is not None else float(self.controller.config.mass)
 
     def latency_horizon(self) -> float:
         """Seconds from a state sample to the moment its command acts on the vehicle."""
@@ -482,7 +500,7 @@ class Companion:
         fl = self.flight
         if fl.phase in ("waiting", "ready"):
             return
-        m_hat = self.controller.m_hat
+        m_hat = self.model_mass()
         t = fl.mission_time(fl.t_last) if fl.t0 is not None else 0.0
         self.say(f"status: {fl.phase:<10} t={t:6.2f} s  error={self.last_error:6.3f} m  "
                  f"thrust={self.last_thrust:5.3f}  m_hat={m_hat:5.3f} kg", log=False)
@@ -505,7 +523,7 @@ class Companion:
         wall = time.monotonic() - self._wall_start
         cpu = time.process_time() - self._cpu_start
         lines.append(f"  cpu {cpu:.2f} s in {wall:.2f} s of flight ({100 * cpu / max(wall, 1e-9):.1f} % of one core)")
-        lines.append(f"  m_hat final {self.controller.m_hat:.4f} kg; result: {self.flight.reason or 'completed'}")
+        lines.append(f"  m_hat final {self.model_mass():.4f} kg; result: {self.flight.reason or 'completed'}")
         lines.append(f"  log: {self.log_path}")
         for line in lines:
             self.say(line, log=True)

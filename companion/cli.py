@@ -78,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--yes", action="store_true", help="skip the confirmation prompt")
     p.add_argument("--live-udp", type=_host_port, default=None, metavar="HOST:PORT",
                    help="stream control signals as JSON datagrams (PlotJuggler UDP server, port 9870)")
+    p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"),
+                   help="flight controller (default msmc, the paper's; the others are baselines)")
     p.add_argument("--latency-compensation", type=_latency, default=None, metavar="auto|off|SECONDS",
                    help="predict the state over the link latency (default: [link] of the config)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
@@ -106,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    options = Options(connect=args.connect, mission_name=args.mission, rate=args.rate, log_dir=args.log_dir,
+    options = Options(connect=args.connect, controller=args.controller, mission_name=args.mission, rate=args.rate, log_dir=args.log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
                       live_udp=args.live_udp, quiet=args.quiet)
     app = Companion(options, cfg, gains, mission)

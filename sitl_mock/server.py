@@ -467,3 +467,30 @@ class MockServer:
     def close(self) -> None:
         for link in self.links:
             link.close()
+
+
+def warm_up(vehicle: Vehicle) -> None:
+    """Run every compiled kernel of the flight stack and the plant once on a throwaway vehicle.
+
+    The first call of a numba function compiles it (seconds on a fresh checkout); doing it
+    before the links open keeps a lockstep client from seeing the simulator stall mid-flight.
+    """
+    plant = Plant(vehicle, Disturbance("paper"))
+    fs = FlightStack(Parameters(vehicle_values(vehicle)), boot_checks_time=0.0)
+    x = plant.initial_state()
+    t = 0.0
+
+    def run(ticks: int) -> None:
+        nonlocal x, t
+        for _ in range(ticks):
+            x = plant.advance(x, fs.step(t, TICK, x), PHYSICS_DT, int(round(TICK / PHYSICS_DT)))
+            t += TICK
+
+    fs.command_mode(t, Mode.POSCTL)
+    fs.command_arm(t, 1.0, 0.0)
+    run(5)
+    fs.attitude_target(t, 7, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.6, np.zeros(3))
+    fs.command_mode(t, Mode.OFFBOARD)
+    run(5)
+    fs.attitude_target(t, 128, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.6, np.zeros(3))
+    run(5)

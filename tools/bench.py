@@ -83,36 +83,32 @@ def show(figures: dict) -> None:
             print(f"  {key:55s} {value}")
 
 
-def run_tool(script: str) -> dict | None:
-    path = ROOT / "tools" / script
-    if not path.exists():
-        print(f"  ({script} not present)")
-        return None
-    proc = subprocess.run([sys.executable, str(path), "--json"], capture_output=True, text=True, timeout=1800)
+def run_tool(script: str) -> str:
+    """The printed figures of another benchmark script of tools/."""
+    proc = subprocess.run([sys.executable, str(ROOT / "tools" / script)], capture_output=True, text=True,
+                          timeout=1800, cwd=ROOT)
     if proc.returncode != 0:
-        print(f"  {script} failed: {proc.stderr.strip().splitlines()[-1:] }")
-        return None
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        return f"{script} failed: {tail}"
+    return proc.stdout.strip()
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--all", action="store_true", help="also run the MAVLink benchmarks (mock, companion)")
     p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"))
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--json", action="store_true", help="print the in-process figures as one JSON object")
     args = p.parse_args(argv)
     figures = {"inprocess": bench_inprocess(args.controller)}
-    if args.all:
-        for name, script in (("sitl_mock", "bench_mock.py"), ("companion", "bench_companion.py")):
-            result = run_tool(script)
-            if result is not None:
-                figures[name] = result
     if args.json:
         print(json.dumps(figures))
-        return 0
-    for section, values in figures.items():
-        print(f"{section}:")
-        show(values) if isinstance(values, dict) else print(f"  {values}")
+    else:
+        print("inprocess:")
+        show(figures["inprocess"])
+    if args.all:
+        for name, script in (("sitl_mock", "bench_mock.py"), ("companion", "bench_companion.py")):
+            print(f"{name} ({script}):")
+            print("  " + run_tool(script).replace("\n", "\n  "))
     return 0
 
 

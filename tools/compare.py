@@ -9,8 +9,9 @@ Paths: ``inprocess`` (controller torque straight to the rotors at 250 Hz),
 ``link_model`` (in-process model of the MAVLink path: state samples at the link rate
 reach the controller one latency late, possibly lost; its rate command and thrust reach
 the autopilot one latency later, where PX4's rate PID closes torque at 500 Hz) and
-``mavlink`` (the companion against sitl_mock as processes; "unavailable" until both
-are runnable). Writes DIR/results.md, DIR/results.json and PNG plots.
+``mavlink`` (the companion against sitl_mock as processes, lockstep at 100 Hz with 10 ms
+one-way latency, the companion's state predictor set to the 20 ms round trip).
+Writes DIR/results.md, DIR/results.json and PNG plots.
 """
 
 from __future__ import annotations
@@ -230,19 +231,59 @@ def run_case(case: Case) -> dict:
     return {k: _finite_or_none(v) for k, v in row.items()}
 
 
-def mavlink_available() -> str:
-    """'' if the companion and the mock can fly a mission over MAVLink here, else why not."""
-    missing = [p for p in ("docs/companion.md", "docs/sitl_mock.md") if not (ROOT / p).exists()]
-    if missing:
-        return "not built yet: " + ", ".join(missing) + " missing"
-    return "lockstep runner not wired yet"
-
-
 def run_mavlink_case(case: Case, row: dict) -> dict:
-    """The MAVLink path (companion and sitl_mock as processes); reports why when unavailable."""
-    reason = mavlink_available()
-    row.update(status="unavailable", failure=reason)
-    return row
+    """The companion against sitl_mock as processes over UDP, in lockstep at 100 Hz with 10 ms latency."""
+    import tempfile
+
+    from companion.mrp import mrp_relative
+    from fly_mock import fly
+
+    vehicle = load_vehicle("default")
+    mass = vehicle.mass * (1.0 + case.mass_error)
+    inertia = [float(v) for v in vehicle.inertia * (1.0 + case.inertia_error)]
+    with tempfile.TemporaryDirectory(prefix="compare_mavlink_") as tmp:
+        tmp = Path(tmp)
+        cfg = tmp / "companion.toml"
+        cfg.write_text((ROOT / "config" / "companion.toml").read_text()
+                       + f"\n[msmc]\nmass_initial = {mass!r}\ninertia_initial = {inertia!r}\n")
+        mock_args = ["--lockstep", "--lockstep-period", repr(1.0 / MAVLINK_RATE_HZ), "--latency", repr(case.latency_s),
+                     "--disturbance", case.disturbance, "--seed", str(case.seed)]
+        companion_args = ["--controller", VARIANTS[case.controller][0], "--rate", repr(MAVLINK_RATE_HZ),
+                          "--config", str(cfg), "--latency-compensation", repr(2 * case.latency_s), "--quiet"]
+        flight = fly(case.mission, mock_args, companion_args, log_dir=tmp / "logs",
+                     connect="udpout" if case.latency_s > 0 else "udpin")
+        if flight.log_path is None:
+            row.update(status="failed", failure=f"companion exit {flight.returncode}, no log")
+            return row
+        c = flight.load_control(tmp / "csv")
+    mission = load_mission(case.mission)
+    phases = ("takeoff", "mission", "landing") if mission.ends_on_ground() else ("takeoff", "mission")
+    flying = np.isin(c["phase_name"], phases) & np.isfinite(c["t_mission"])   # not the appended landing
+    t, err = c["t_mission"][flying], c["err_norm"][flying]
+    outside = np.nonzero(err > 0.05)[0]
+    if not outside.size:
+        settle = float(t[0])
+    else:
+        settle = float(t[outside[-1] + 1]) if outside[-1] + 1 < t.size else math.inf
+    window = metrics_window(mission)
+    mask = t >= (settle if window is None else window)
+    sigma = np.stack([c[f"sigma_{a}"] for a in "xyz"], axis=1)[flying][mask]
+    sigma_d = np.stack([c[f"sigma_d_{a}"] for a in "xyz"], axis=1)[flying][mask]
+    att = [np.degrees(4 * np.arctan(np.linalg.norm(mrp_relative(s, d)))) for s, d in zip(sigma, sigma_d)
+           if np.isfinite(d).all()]
+    failure = "" if flight.returncode == 0 else f"companion exit {flight.returncode}"
+    if mask.any() and err[mask].max() > FAIL_POSITION_ERROR_M:
+        failure = failure or "position error over 0.5 m"
+    step = max(1, int(round(MAVLINK_RATE_HZ / TRACE_RATE_HZ)))
+    row.update(
+        status="failed" if failure else "ok", failure=failure, settle_time_s=settle,
+        rms_pos_err_m=float(np.sqrt(np.mean(err[mask] ** 2))) if mask.any() else None,
+        max_pos_err_m=float(err[mask].max()) if mask.any() else None,
+        max_att_err_deg=float(max(att)) if att else None,
+        thrust_sat_fraction=float(np.mean(c["saturated"][flying] > 0.5)), torque_sat_fraction=None,
+        torque_rate_rms=None, m_hat_final=float(c["m_hat"][flying][-1]) if flying.any() else None,
+        trace_t=t[::step].tolist(), trace_err=err[::step].tolist())
+    return {k: _finite_or_none(v) for k, v in row.items()}
 
 
 def comparison_cases(missions, controllers, paths, seed: int) -> list[Case]:
