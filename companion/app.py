@@ -139,7 +139,9 @@ class Companion:
 
     def _warm_up(self) -> None:
         """Compile and exercise the control path once so that the first real step does not wait for numba."""
+        from companion import mrp
         from companion.state import VehicleState
+        mrp.warm_up()
         ref = self.flight.trajectory.sample(0.0)
         probe = VehicleState(ref.position.copy(), np.zeros(3), np.zeros(3), np.zeros(3))
         self.controller.step(0.0, probe, ref)

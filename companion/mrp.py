@@ -294,3 +294,14 @@ def mrp_integrate(sigma, omega, dt):
         return sigma.copy()
     step = omega * (np.tan(0.25 * rate * dt) / rate)
     return mrp_compose(sigma, step)
+
+
+def warm_up() -> None:
+    """Call every function here once, so that numba compiles (or loads) them before a real-time loop starts."""
+    v = np.array([0.1, -0.2, 0.3])
+    q = mrp_to_quat(v)
+    r = mrp_to_dcm(v)
+    skew(v), vee(r), cross(v, v), mat_vec(r, v), mat_t_vec(r, v), mat_t_mat(r, r)
+    mrp_kinematics(v), mrp_shadow(v), mrp_canonical(v), quat_to_mrp(q), quat_to_dcm(q), dcm_to_quat(r)
+    dcm_to_mrp(r), quat_multiply(q, q), mrp_compose(v, v), mrp_relative(v, v), quat_to_euler(q)
+    euler_to_quat(0.1, 0.2, 0.3), yaw_of_dcm(r), tilt_of_dcm(r), mrp_integrate(v, v, 0.01)

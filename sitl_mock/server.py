@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion import mrp
 from companion.mrp import euler_to_quat, mrp_to_dcm, mrp_to_quat, quat_multiply, quat_to_euler
+from sitl_mock import control
 from sitl_mock import flight_stack as fsm
 from sitl_mock import mavlink_io as mio
 from sitl_mock.disturbance import Disturbance, Gust
@@ -422,6 +424,7 @@ class MockServer:
             pass
 
     def run(self) -> None:
+        warm_up(self.vehicle)
         self._report()
         if self.opt.lockstep:
             self._run_lockstep()
@@ -475,6 +478,7 @@ def warm_up(vehicle: Vehicle) -> None:
     The first call of a numba function compiles it (seconds on a fresh checkout); doing it
     before the links open keeps a lockstep client from seeing the simulator stall mid-flight.
     """
+    mrp.warm_up()
     plant = Plant(vehicle, Disturbance("paper"))
     fs = FlightStack(Parameters(vehicle_values(vehicle)), boot_checks_time=0.0)
     x = plant.initial_state()
@@ -494,3 +498,4 @@ def warm_up(vehicle: Vehicle) -> None:
     run(5)
     fs.attitude_target(t, 128, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.6, np.zeros(3))
     run(5)
+    control.attitude_from_thrust(np.array([0.0, 0.0, -0.5]), 0.0)

@@ -267,6 +267,8 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
         settle = float(t[outside[-1] + 1]) if outside[-1] + 1 < t.size else math.inf
     window = metrics_window(mission)
     mask = t >= (settle if window is None else window)
+    if not mask.any():                      # never settled: the last sample, as in-process
+        mask[-1] = True
     sigma = np.stack([c[f"sigma_{a}"] for a in "xyz"], axis=1)[flying][mask]
     sigma_d = np.stack([c[f"sigma_d_{a}"] for a in "xyz"], axis=1)[flying][mask]
     att = [np.degrees(4 * np.arctan(np.linalg.norm(mrp_relative(s, d)))) for s, d in zip(sigma, sigma_d)
