@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,21 +24,11 @@ import pytest
 from pymavlink import mavutil
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "tools"))
+
+from fly_mock import free_udp_ports  # noqa: E402,F401  (one home for the port picker)
 OFFBOARD, POSCTL, HOLD, LAND, RTL, TAKEOFF = 393216, 196608, 50593792, 100925440, 84148224, 33816576
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
-
-
-def free_udp_ports(count: int) -> list[int]:
-    """``count`` distinct UDP ports that were free a moment ago."""
-    socks, ports = [], []
-    for _ in range(count):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
 
 
 def px4_main_mode(custom_mode: int) -> tuple[int, int]:

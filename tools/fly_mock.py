@@ -27,6 +27,7 @@ sys.path.insert(0, str(REPO))
 
 
 def free_udp_ports(count: int) -> list[int]:
+    """``count`` distinct UDP ports on loopback that were free a moment ago."""
     socks, ports = [], []
     for _ in range(count):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
