@@ -484,13 +484,13 @@ class Companion:
 
     def _send_live(self, t: float, kind: str) -> None:
         rec = self.record
-        payload = {"timestamp": t, "phase": self.flight.phase, "thrust": float(rec[CONTROL_INDEX["thrust"]])}
+        payload = {"timestamp": t, "phase": self.flight.phase, "thrust": float(rec[CONTROL_INDEX["thrust"]][0])}
         for name in ("pos", "pos_d", "omega_c", "s1", "s2"):
             v = rec[CONTROL_INDEX[name]]
             if np.isfinite(v).all():
                 payload[name] = {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
         if kind == "control":
-            payload["m_hat"] = float(rec[CONTROL_INDEX["m_hat"]])
+            payload["m_hat"] = float(rec[CONTROL_INDEX["m_hat"]][0])
             payload["error"] = self.last_error
         try:
             self._live.sendto(json.dumps(payload).encode(), self.opt.live_udp)

@@ -7,9 +7,11 @@ chose. Times are simulation times from the logs, never wall-clock thresholds.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
+import socket
 import sys
 import time
 from pathlib import Path
@@ -109,9 +111,27 @@ def test_trajectories_track_within_5cm(tmp_path, mission):
 
 
 def test_thrust_scale_25_percent_off(tmp_path):
+    """T_max configured 25 N against the true 20 N; also streams the live JSON signals meanwhile."""
+    live = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    live.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    live.bind(("127.0.0.1", 0))
+    live.setblocking(False)
     config = _config(tmp_path, replace=("thrust_max = 20.0 ", "thrust_max = 25.0 "))
-    flight = fly("paper_takeoff_hover_land", ["--lockstep"], ["--config", config], log_dir=tmp_path / "logs")
+    flight = fly("paper_takeoff_hover_land", ["--lockstep"],
+                 ["--config", config, "--live-udp", f"127.0.0.1:{live.getsockname()[1]}"], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
+    datagrams = []
+    while True:
+        try:
+            datagrams.append(json.loads(live.recv(65536)))
+        except BlockingIOError:
+            break
+    live.close()
+    assert len(datagrams) > 500
+    stamps = [d["timestamp"] for d in datagrams]
+    assert stamps == sorted(stamps)
+    assert {"mission", "landing"} <= {d["phase"] for d in datagrams}
+    assert all(set(d["pos"]) == {"x", "y", "z"} for d in datagrams if "pos" in d)
     c = flight.load_control(tmp_path / "csv")
     rms, mx = flight.error_after(6.0)
     assert rms < RMS_BOUND, (rms, mx)
@@ -151,6 +171,15 @@ def _during_mission(action):
         assert _wait_for(proc, r"phase: mission", lines), "".join(lines)
         action(proc, ports)
     return during
+
+
+def test_baseline_controller_flies_over_mavlink(tmp_path):
+    """--controller cascade: the PX4-style baseline through the same program, exact model."""
+    flight = fly("paper_takeoff_hover_land", ["--lockstep"], ["--controller", "cascade"], log_dir=tmp_path / "logs")
+    assert flight.returncode == 0, flight.stdout + flight.stderr
+    flight.load_control(tmp_path / "csv")
+    rms, _ = flight.error_after(6.0)
+    assert rms < 0.10
 
 
 def test_companion_killed_mid_flight_mock_falls_back(tmp_path):
