@@ -9,15 +9,16 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from companion.cascade import (RATE_GAIN_SIZE, RATE_STATE_SIZE, RG_D, RG_DGYRO_HZ, RG_FF,  # noqa: F401
+                               RG_I, RG_LIM, RG_P, RG_YAW_TQ_HZ, RS_INT)
+from companion.cascade import attitude_control as px4_attitude_control
+from companion.cascade import rate_control as px4_rate_torque
 from companion.mrp import cross, dcm_to_quat, quat_multiply
 
-# Rate-control gain vector layout (each block roll, pitch, yaw).
-G_P, G_I, G_D, G_FF, G_LIM = 0, 3, 6, 9, 12
-G_YAW_CUTOFF = 15
-GAIN_SIZE = 16
-# Rate-control state layout.
-S_INT, S_OMEGA_PREV, S_DOMEGA, S_YAW_TQ, S_SATURATED, S_INIT = 0, 3, 6, 9, 10, 11
-STATE_SIZE = 12
+# PX4's rate controller lives in companion.cascade; the mock adds the mixer and PX4's
+# landed handling. State: the controller's, then the mixer's saturation flag.
+S_SATURATED = RATE_STATE_SIZE
+STATE_SIZE = RATE_STATE_SIZE + 1
 
 SQRT1_2 = 0.7071067811865476
 # Quad-X rotor signs of the SIH geometry (sitl_mock.plant.rotor_wrench).
@@ -25,20 +26,20 @@ ROLL_SIGN = np.array([-1.0, 1.0, 1.0, -1.0])
 PITCH_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
 YAW_SIGN = np.array([1.0, 1.0, -1.0, -1.0])
 DGYRO_CUTOFF_HZ = 20.0
-I_REFERENCE_RATE = np.radians(400.0)
 
 
 def rate_gains(params) -> np.ndarray:
     """Packed rate-controller gains from MC_*RATE_* parameters (ideal form: K times P, I, D)."""
-    g = np.zeros(GAIN_SIZE)
+    g = np.zeros(RATE_GAIN_SIZE)
     for axis, (name, lim) in enumerate((("ROLLRATE", "RR"), ("PITCHRATE", "PR"), ("YAWRATE", "YR"))):
         k = params[f"MC_{name}_K"]
-        g[G_P + axis] = k * params[f"MC_{name}_P"]
-        g[G_I + axis] = k * params[f"MC_{name}_I"]
-        g[G_D + axis] = k * params[f"MC_{name}_D"]
-        g[G_FF + axis] = params[f"MC_{name}_FF"]
-        g[G_LIM + axis] = params[f"MC_{lim}_INT_LIM"]
-    g[G_YAW_CUTOFF] = params["MC_YAW_TQ_CUTOFF"]
+        g[RG_P + axis] = k * params[f"MC_{name}_P"]
+        g[RG_I + axis] = k * params[f"MC_{name}_I"]
+        g[RG_D + axis] = k * params[f"MC_{name}_D"]
+        g[RG_FF + axis] = params[f"MC_{name}_FF"]
+        g[RG_LIM + axis] = params[f"MC_{lim}_INT_LIM"]
+    g[RG_DGYRO_HZ] = DGYRO_CUTOFF_HZ
+    g[RG_YAW_TQ_HZ] = params["MC_YAW_TQ_CUTOFF"]
     return g
 
 
@@ -91,64 +92,27 @@ def mix(thrust, torque):
 
 @njit(cache=True)
 def rate_control(omega, rate_sp, thrust, gains, state, landed, dt):
-    """PX4 rate PID (P, I, D on measured acceleration, FF) and mixer; rotor commands 0..1.
+    """PX4 rate PID (companion.cascade.rate_control) and mixer; rotor commands 0..1.
 
     ``rate_sp`` [rad/s] FRD; a NaN yaw rate means "no yaw control" (setpoint = measured).
-    ``state`` (integrator, filters) is updated in place.
+    The integrator is reset while landed and frozen while the mixer saturates, as in PX4.
+    ``state`` is updated in place.
     """
-    if state[S_INIT] == 0.0:
-        state[S_OMEGA_PREV:S_OMEGA_PREV + 3] = omega
-        state[S_INIT] = 1.0
-    alpha = dt / (dt + 1.0 / (2.0 * np.pi * DGYRO_CUTOFF_HZ))
-    torque = np.empty(3)
-    for i in range(3):
-        sp = rate_sp[i]
-        if not np.isfinite(sp):
-            sp = omega[i]
-        err = sp - omega[i]
-        domega = (omega[i] - state[S_OMEGA_PREV + i]) / dt
-        state[S_DOMEGA + i] += alpha * (domega - state[S_DOMEGA + i])
-        state[S_OMEGA_PREV + i] = omega[i]
-        torque[i] = (gains[G_P + i] * err + state[S_INT + i] - gains[G_D + i] * state[S_DOMEGA + i]
-                     + gains[G_FF + i] * sp)
-        if not landed and state[S_SATURATED] == 0.0:
-            factor = max(0.0, 1.0 - (err / I_REFERENCE_RATE) ** 2)
-            lim = gains[G_LIM + i]
-            state[S_INT + i] = min(max(state[S_INT + i] + factor * gains[G_I + i] * err * dt, -lim), lim)
-        elif landed:
-            state[S_INT + i] = 0.0
-    cutoff = gains[G_YAW_CUTOFF]
-    if cutoff > 0.0:
-        a = dt / (dt + 1.0 / (2.0 * np.pi * cutoff))
-        state[S_YAW_TQ] += a * (torque[2] - state[S_YAW_TQ])
-        torque[2] = state[S_YAW_TQ]
-    for i in range(3):
-        torque[i] = min(max(torque[i], -1.0), 1.0)
+    sp = rate_sp.copy()
+    if not np.isfinite(sp[2]):
+        sp[2] = omega[2]
+    if landed:
+        state[RS_INT:RS_INT + 3] = 0.0
+    torque = px4_rate_torque(omega, sp, gains, state[:RATE_STATE_SIZE], dt, landed or state[S_SATURATED] != 0.0)
     u, saturated = mix(thrust, torque)
     state[S_SATURATED] = 1.0 if saturated else 0.0
     return u
 
 
 @njit(cache=True)
-def attitude_control(q, q_sp, gains, rate_max, yaw_rate_ff):
-    """Body rates [rad/s] towards ``q_sp`` from ``q``: P on the quaternion error, clamped.
-
-    A NaN ``yaw_rate_ff`` adds nothing.
-    """
-    qc = np.empty(4)
-    qc[0] = q[0]
-    qc[1:] = -q[1:]
-    qe = quat_multiply(qc, q_sp)
-    if qe[0] < 0.0:
-        qe = -qe
-    rates = np.empty(3)
-    for i in range(3):
-        rates[i] = 2.0 * gains[i] * qe[1 + i]
-    if np.isfinite(yaw_rate_ff):
-        rates[2] += yaw_rate_ff
-    for i in range(3):
-        rates[i] = min(max(rates[i], -rate_max[i]), rate_max[i])
-    return rates
+def attitude_control(q, q_sp, gains, rate_max, yaw_rate_ff, yaw_weight):
+    """PX4's attitude law (companion.cascade.attitude_control): body rates [rad/s] towards ``q_sp``."""
+    return px4_attitude_control(q, q_sp, gains, yaw_weight, yaw_rate_ff, rate_max)
 
 
 @njit(cache=True)

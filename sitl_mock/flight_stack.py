@@ -104,7 +104,7 @@ class FlightStack:
         self.pos_ctl = control.PositionControl()
         self.rate_state = np.zeros(control.STATE_SIZE)
         self._gains_version = -1
-        self.rate_gains = np.zeros(control.GAIN_SIZE)
+        self.rate_gains = np.zeros(control.RATE_GAIN_SIZE)
         self.rate_sp = np.zeros(3)
         self.q_sp = np.array([1.0, 0, 0, 0])
         self.thrust_sp = 0.0
@@ -360,7 +360,7 @@ class FlightStack:
         p = self.params
         gains = np.array((p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_YAW_P"]))
         rate_max = np.radians((p["MC_ROLLRATE_MAX"], p["MC_PITCHRATE_MAX"], p["MC_YAWRATE_MAX"]))
-        return control.attitude_control(q, q_sp, gains, rate_max, yaw_rate_ff)
+        return control.attitude_control(q, q_sp, gains, rate_max, yaw_rate_ff, p["MC_YAW_WEIGHT"])
 
     def _position_mode(self, now, dt, x, q) -> bool:
         """Position/velocity control of Hold, Position, Land, Return, Takeoff, offboard position."""

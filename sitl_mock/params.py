@@ -58,6 +58,7 @@ _SPECS = (
     ("MIS_TAKEOFF_ALT", REAL32, 2.5, 0.0, 1000.0),
     ("RTL_RETURN_ALT", REAL32, 60.0, 0.0, 1000.0),
     ("MC_ROLL_P", REAL32, 4.0, 0.0, 12.0),
+    ("MC_YAW_WEIGHT", REAL32, 0.4, 0.0, 1.0),
     ("MC_PITCH_P", REAL32, 4.0, 0.0, 12.0),
     ("MC_YAW_P", REAL32, 2.8, 0.0, 5.0),
     ("MC_ROLLRATE_MAX", REAL32, 220.0, 0.0, 1800.0),

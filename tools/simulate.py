@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -19,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companion.config import ConfigError  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
-from companion.msmc import MsmcController, load_msmc_config  # noqa: E402
+from companion.controllers import make_controller as build_controller  # noqa: E402
 from sitl_mock.disturbance import MODELS, Disturbance  # noqa: E402
 from sitl_mock.inprocess import FlightRecord, fly  # noqa: E402
 from sitl_mock.plant import Plant  # noqa: E402
@@ -28,16 +27,9 @@ from sitl_mock.vehicle import load_vehicle  # noqa: E402
 
 def make_controller(name: str, config_path, vehicle, mass_error: float, inertia_error: float,
                     overrides: dict | None = None):
-    """A controller whose model knowledge is (1 + error) times the vehicle's truth."""
-    mass0 = vehicle.mass * (1.0 + mass_error)
-    inertia0 = tuple(vehicle.inertia * (1.0 + inertia_error))
-    if name == "msmc":
-        cfg = load_msmc_config(config_path)
-        cfg = dataclasses.replace(cfg, mass_initial=mass0, inertia_initial=inertia0,
-                                  thrust_max=vehicle.thrust_max, **(overrides or {}))
-        return MsmcController(cfg, gravity=vehicle.body.gravity)
-    from companion.controllers import make_controller as make_baseline
-    return make_baseline(name, config_path, mass=mass0, inertia=inertia0, vehicle=vehicle)
+    """Controller ``name`` whose model of the vehicle is (1 + error) times its true mass and inertia."""
+    return build_controller(name, config_path, mass=vehicle.mass * (1.0 + mass_error),
+                            inertia=vehicle.inertia * (1.0 + inertia_error), vehicle=vehicle, **(overrides or {}))
 
 
 def metrics_window(mission) -> float | None:
