@@ -218,7 +218,7 @@ class Companion:
         self.commands.set_message_interval(system.MSG_EXTENDED_SYS_STATE, 10.0, now)
         cap = self.cfg.telemetry.other_streams_hz
         if cap > 0:
-            unused = system.FAST_UNUSED_STREAMS + ((system.MSG_ATTITUDE_QUATERNION,)
+            unused = system.FAST_UNUSED_STREAMS + ((system.MSG_ATTITUDE_QUATERNION, system.MSG_LOCAL_POSITION_NED)
                                                    if self.telemetry.source == "odometry" else ())
             for message_id in unused:
                 self.commands.set_message_interval(message_id, cap, now)

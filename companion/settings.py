@@ -63,7 +63,7 @@ class Telemetry:
     max_position: float = param(10000.0, 1.0, 1e6, doc="largest plausible |position|, m")
     max_speed: float = param(50.0, 1.0, 1000.0, doc="largest plausible |velocity|, m/s")
     max_rate: float = param(40.0, 1.0, 1000.0, doc="largest plausible |body rate|, rad/s")
-    other_streams_hz: float = param(10.0, 0.0, 1000.0,
+    other_streams_hz: float = param(2.0, 0.0, 1000.0,
                                     doc="cap for the fast streams we do not fly on (ATTITUDE, HIGHRES_IMU, "
                                         "GLOBAL_POSITION_INT, ...); 0 leaves PX4's rates alone")
 
