@@ -12,6 +12,7 @@ from numba import njit
 from companion.cascade import (RATE_GAIN_SIZE, RATE_STATE_SIZE, RG_D, RG_DGYRO_HZ, RG_FF,  # noqa: F401
                                RG_I, RG_LIM, RG_P, RG_YAW_TQ_HZ, RS_INT)
 from companion.cascade import attitude_control as px4_attitude_control
+from companion.cascade import position_control as px4_position_control
 from companion.cascade import rate_control as px4_rate_torque
 from companion.mrp import cross, dcm_to_quat, quat_multiply
 
@@ -26,6 +27,7 @@ ROLL_SIGN = np.array([-1.0, 1.0, 1.0, -1.0])
 PITCH_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
 YAW_SIGN = np.array([1.0, 1.0, -1.0, -1.0])
 DGYRO_CUTOFF_HZ = 20.0
+THRUST_XY_MARGIN = 0.3      # MPC_THR_XY_MARG
 
 
 def rate_gains(params) -> np.ndarray:
@@ -143,44 +145,38 @@ def attitude_from_thrust(thrust_ned, yaw):
 
 
 class PositionControl:
-    """PX4-like cascade: position P -> velocity PID -> thrust vector (normalised, NED)."""
+    """PX4's position and velocity control (companion.cascade.position_control) on MPC_* parameters.
+
+    Axes of the position setpoint that are NaN are velocity-controlled (feed-forward only).
+    """
 
     def __init__(self):
         self.integral = np.zeros(3)
         self.velocity_sp = np.zeros(3)
+        self._vel_prev: np.ndarray | None = None
 
     def reset(self) -> None:
         self.integral[:] = 0.0
+        self._vel_prev = None
 
     def update(self, params, pos, vel, pos_sp, vel_ff, acc_ff, xy_speed_max, dz_speed_max, dt,
                hover) -> np.ndarray:
         """Thrust vector (normalised, NED) for position ``pos_sp`` (NaN axes: velocity control)."""
         g = 9.81
-        vel_sp = np.where(np.isfinite(vel_ff), vel_ff, 0.0)
-        gains = (params["MPC_XY_P"], params["MPC_XY_P"], params["MPC_Z_P"])
-        for i in range(3):
-            if np.isfinite(pos_sp[i]):
-                vel_sp[i] += gains[i] * (pos_sp[i] - pos[i])
-        vxy = np.hypot(vel_sp[0], vel_sp[1])
-        if vxy > xy_speed_max > 0.0:
-            vel_sp[:2] *= xy_speed_max / vxy
-        vel_sp[2] = min(max(vel_sp[2], -params["MPC_Z_VEL_MAX_UP"]), dz_speed_max)
-        self.velocity_sp = vel_sp
-        err = vel_sp - vel
-        p = np.array((params["MPC_XY_VEL_P_ACC"], params["MPC_XY_VEL_P_ACC"], params["MPC_Z_VEL_P_ACC"]))
-        i_gain = np.array((params["MPC_XY_VEL_I_ACC"], params["MPC_XY_VEL_I_ACC"], params["MPC_Z_VEL_I_ACC"]))
-        acc = p * err + self.integral + np.where(np.isfinite(acc_ff), acc_ff, 0.0)
-        thr = (acc - np.array((0.0, 0.0, g))) * (hover / g)
-        thr_min, thr_max = params["MPC_THR_MIN"], params["MPC_THR_MAX"]
-        integrate = np.ones(3, dtype=bool)
-        if (thr[2] > -thr_min and err[2] > 0.0) or (thr[2] < -thr_max and err[2] < 0.0):
-            integrate[2] = False
-        thr[2] = min(max(thr[2], -thr_max), -thr_min)
-        tilt = np.tan(np.radians(params["MPC_TILTMAX_AIR"]))
-        lateral = np.hypot(thr[0], thr[1])
-        lateral_max = min(-thr[2] * tilt, np.sqrt(max(thr_max ** 2 - thr[2] ** 2, 0.0)))
-        if lateral > lateral_max:
-            thr[:2] *= lateral_max / lateral
-            integrate[:2] = False
-        self.integral = np.where(integrate, np.clip(self.integral + i_gain * err * dt, -g, g), self.integral)
+        xy_p, z_p = params["MPC_XY_P"], params["MPC_Z_P"]
+        gains = np.array([
+            xy_p, xy_p, z_p,
+            params["MPC_XY_VEL_P_ACC"], params["MPC_XY_VEL_P_ACC"], params["MPC_Z_VEL_P_ACC"],
+            params["MPC_XY_VEL_I_ACC"], params["MPC_XY_VEL_I_ACC"], params["MPC_Z_VEL_I_ACC"],
+            params["MPC_XY_VEL_D_ACC"], params["MPC_XY_VEL_D_ACC"], params["MPC_Z_VEL_D_ACC"],
+            xy_speed_max if xy_speed_max > 0.0 else 1e9, params["MPC_Z_VEL_MAX_UP"], dz_speed_max,
+            np.radians(params["MPC_TILTMAX_AIR"]), params["MPC_THR_MIN"], params["MPC_THR_MAX"],
+            THRUST_XY_MARGIN, hover, g])
+        ref_pos = np.where(np.isfinite(pos_sp), pos_sp, pos)
+        ref_vel = np.where(np.isfinite(vel_ff), vel_ff, 0.0)
+        ref_acc = np.where(np.isfinite(acc_ff), acc_ff, 0.0)
+        accel = np.zeros(3) if self._vel_prev is None or dt <= 0.0 else (vel - self._vel_prev) / dt
+        self._vel_prev = np.array(vel, dtype=np.float64)
+        thr, self.velocity_sp = px4_position_control(np.asarray(pos, dtype=np.float64), self._vel_prev,
+                                                     accel, ref_pos, ref_vel, ref_acc, self.integral, gains, dt)
         return thr

@@ -499,3 +499,5 @@ def warm_up(vehicle: Vehicle) -> None:
     fs.attitude_target(t, 128, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.6, np.zeros(3))
     run(5)
     control.attitude_from_thrust(np.array([0.0, 0.0, -0.5]), 0.0)
+    nan3 = np.full(3, math.nan)
+    control.PositionControl().update(fs.params, x[1:4], x[4:7], np.zeros(3), nan3, nan3, 12.0, 1.5, TICK, 0.5)
