@@ -230,6 +230,37 @@ def test_mode_change_by_second_client_yields(tmp_path):
     assert not any(m.get_type() == "COMMAND_LONG" and m.command == 176 for m in msgs[first_pos:])
 
 
+def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path):
+    """Random, truncated and corrupted datagrams at the companion's port during the mission."""
+    rng = np.random.default_rng(5)
+    valid = mavutil.mavlink.MAVLink(None, 1, 1).heartbeat_encode(2, 12, 129, 393216, 4, 3).pack(
+        mavutil.mavlink.MAVLink(None, 1, 1))
+
+    def blast(proc, ports):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for k in range(3000):
+            kind = k % 3
+            if kind == 0:
+                data = rng.integers(0, 256, int(rng.integers(1, 600)), dtype=np.uint8).tobytes()
+            elif kind == 1:
+                data = valid[: int(rng.integers(1, len(valid)))]
+            else:
+                bad = bytearray(valid)
+                bad[int(rng.integers(1, len(bad)))] ^= 0xFF
+                data = bytes(bad)
+            sock.sendto(data, ("127.0.0.1", ports["onboard"]))
+        sock.close()
+    flight = fly("paper_takeoff_hover_land", ["--lockstep"], [], log_dir=tmp_path / "logs",
+                 during=_during_mission(blast))
+    assert flight.returncode == 0, flight.stdout + flight.stderr
+    assert "Traceback" not in flight.stderr
+    flight.load_control(tmp_path / "csv")
+    rms, _ = flight.error_after(6.0)
+    assert rms < RMS_BOUND
+    undecodable = int(re.search(r"undecodable packets (\d+)", flight.stdout).group(1))
+    assert undecodable > 0
+
+
 def test_sigint_lands_under_control_and_exits_1(tmp_path):
     flight = fly("circle", ["--lockstep"], [], log_dir=tmp_path / "logs",
                  during=_during_mission(lambda proc, ports: proc.send_signal(signal.SIGINT)))
