@@ -1,0 +1,250 @@
+"""Real PX4 SITL (SIH) for tests and measurements: start and stop instances, record SIH's ground truth.
+
+    px4 = start_px4()                      # a fresh PX4 on a free instance; px4.connect for the companion
+    with TruthRecorder(px4) as truth:      # HIL_STATE_QUATERNION from SIH's display link, stamped on receipt
+        ...fly...
+    px4.stop()
+
+The PX4 build is found through ``PX4_SITL`` (the path of a ``px4-sitl`` script, see
+``../shared/px4-sitl/README.md``), else ``../shared/px4-sitl/px4-sitl`` beside the checkout.
+Instance N uses PX4's ports: onboard link 14580+N -> 14540+N, GCS link 18570+N -> 14550,
+SIH display 19450+N -> 19410+N, system id N+1. Instances are reserved with a lock file, so
+concurrent processes never pick the same one.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import math
+import os
+import socket
+import subprocess
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+ENV_VAR = "PX4_SITL"
+DEFAULT_SCRIPT = REPO.parent / "shared" / "px4-sitl" / "px4-sitl"
+LOCK_DIR = Path(tempfile.gettempdir()) / "px4-sitl-instances"
+WGS84_A = 6378137.0
+WGS84_E2 = 6.69437999014e-3
+
+
+def px4_sitl_script() -> Path | None:
+    """The ``px4-sitl`` script to use, or None where no PX4 build is at hand."""
+    configured = os.environ.get(ENV_VAR)
+    path = Path(configured) if configured else DEFAULT_SCRIPT
+    return path if path.is_file() and os.access(path, os.X_OK) else None
+
+
+def missing_reason() -> str:
+    """One line saying why real-PX4 work cannot run here and how to point it at a build."""
+    return (f"no real PX4 SITL build: set {ENV_VAR}=/path/to/px4-sitl (the script of ../shared/px4-sitl, "
+            f"looked for {os.environ.get(ENV_VAR) or DEFAULT_SCRIPT})")
+
+
+def instance_ports(instance: int) -> dict[str, int]:
+    """PX4's UDP ports of SITL instance ``instance`` (px4-rc.mavlink, SIH display)."""
+    return {"onboard_local": 14580 + instance, "onboard_remote": 14540 + instance,
+            "gcs_local": 18570 + instance, "display_local": 19450 + instance,
+            "display_remote": 19410 + instance}
+
+
+def _ports_free(instance: int) -> bool:
+    for port in instance_ports(instance).values():
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+        finally:
+            sock.close()
+    return True
+
+
+def reserve_instance(first: int = 20, last: int = 99):
+    """(instance, lock file handle) of a free instance in [first, last]; keep the handle while it runs."""
+    LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    for instance in range(first, last + 1):
+        handle = open(LOCK_DIR / f"{instance}.lock", "w")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        if _ports_free(instance):
+            return instance, handle
+        handle.close()
+    raise RuntimeError(f"no free PX4 SITL instance in [{first}, {last}]")
+
+
+@dataclass
+class Px4Sitl:
+    """One running PX4 SITL: its instance, process id and working directory (parameters, px4.log)."""
+
+    instance: int
+    pid: int
+    workdir: Path
+    script: Path
+    speed: float = 1.0
+    _lock: object = field(default=None, repr=False)
+
+    @property
+    def ports(self) -> dict[str, int]:
+        return instance_ports(self.instance)
+
+    @property
+    def sysid(self) -> int:
+        return self.instance + 1
+
+    @property
+    def connect(self) -> str:
+        """The companion's connection string for PX4's onboard link."""
+        return f"udpin:127.0.0.1:{self.ports['onboard_remote']}"
+
+    @property
+    def log_text(self) -> str:
+        path = self.workdir / "px4.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def running(self) -> bool:
+        if not self.pid:
+            return False
+        try:
+            os.kill(self.pid, 0)
+        except OSError:
+            return False
+        return True
+
+    def stop(self) -> None:
+        """Stop PX4 (SIGTERM, then SIGKILL) and release the instance; the workdir stays."""
+        if self.pid:
+            subprocess.run([str(self.script), "stop", str(self.pid)], check=False,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            self.pid = 0
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+
+def start_px4(instance: int | None = None, workdir: Path | None = None, speed: float | None = None,
+              model: str = "sihsim_quadx", script: Path | None = None, timeout: float = 60.0) -> Px4Sitl:
+    """Boot PX4 SITL (fresh parameters unless ``workdir`` holds some) and return once it is up."""
+    script = script or px4_sitl_script()
+    if script is None:
+        raise RuntimeError(missing_reason())
+    lock = None
+    if instance is None:
+        instance, lock = reserve_instance()
+    cmd = [str(script), "start", "-i", str(instance), "-m", model]
+    if workdir is not None:
+        cmd += ["-w", str(workdir)]
+    if speed is not None and speed != 1.0:
+        cmd += ["-s", repr(float(speed))]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        if lock is not None:
+            lock.close()
+        raise RuntimeError(f"PX4 SITL instance {instance} did not boot within {timeout:g} s") from None
+    if done.returncode != 0 or not done.stdout.strip():
+        if lock is not None:
+            lock.close()
+        raise RuntimeError(f"PX4 SITL instance {instance} failed to start: "
+                           f"{(done.stderr or done.stdout).strip().splitlines()[-1:] or '?'}")
+    pid, work = done.stdout.split()[:2]
+    return Px4Sitl(instance, int(pid), Path(work), script, float(speed or 1.0), lock)
+
+
+def geodetic_to_ned(lat_deg, lon_deg, alt_m, lat0_deg: float, lon0_deg: float, alt0_m: float) -> np.ndarray:
+    """NED position [m] of WGS-84 points relative to a geodetic origin (exact, via ECEF)."""
+    def ecef(lat, lon, alt):
+        lat, lon = np.radians(lat), np.radians(lon)
+        n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+        return np.stack([(n + alt) * np.cos(lat) * np.cos(lon), (n + alt) * np.cos(lat) * np.sin(lon),
+                         (n * (1.0 - WGS84_E2) + alt) * np.sin(lat)], axis=-1)
+    d = ecef(np.asarray(lat_deg, float), np.asarray(lon_deg, float), np.asarray(alt_m, float)) - ecef(
+        lat0_deg, lon0_deg, alt0_m)
+    la, lo = math.radians(lat0_deg), math.radians(lon0_deg)
+    rot = np.array([[-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)],
+                    [-math.sin(lo), math.cos(lo), 0.0],
+                    [-math.cos(la) * math.cos(lo), -math.cos(la) * math.sin(lo), -math.sin(la)]])
+    return d @ rot.T
+
+
+@dataclass
+class TruthTrace:
+    """SIH's ground truth as arrays: wall time of receipt [unix s], NED position [m] relative to the
+    first sample, NED velocity [m/s], attitude quaternion w-x-y-z (body FRD -> NED), body rates [rad/s]."""
+
+    time: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    q: np.ndarray
+    omega: np.ndarray
+    origin: tuple[float, float, float]
+
+    def __len__(self) -> int:
+        return self.time.size
+
+
+class TruthRecorder:
+    """Records SIH's HIL_STATE_QUATERNION (25 Hz, ``time_usec`` 0) on the display port, in a thread."""
+
+    def __init__(self, px4_or_port, host: str = "127.0.0.1"):
+        port = px4_or_port if isinstance(px4_or_port, int) else px4_or_port.ports["display_remote"]
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.settimeout(0.2)
+        self._rows: list[tuple] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"sih-truth-{port}", daemon=True)
+
+    def __enter__(self) -> "TruthRecorder":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        self.sock.close()
+
+    def _run(self) -> None:
+        mav = mavlink2.MAVLink(None)
+        mav.robust_parsing = True
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            now = time.time()
+            for msg in mav.parse_buffer(data) or ():
+                if msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+                    self._rows.append((now, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 1e-2,
+                                       msg.vy * 1e-2, msg.vz * 1e-2, *msg.attitude_quaternion, msg.rollspeed,
+                                       msg.pitchspeed, msg.yawspeed))
+
+    def trace(self, origin: tuple[float, float, float] | None = None) -> TruthTrace:
+        """Everything recorded so far; positions relative to ``origin`` (lat, lon, alt) or the first sample."""
+        rows = np.array(self._rows, dtype=float).reshape(-1, 14)
+        if origin is None:
+            origin = tuple(rows[0, 1:4]) if len(rows) else (0.0, 0.0, 0.0)
+        pos = geodetic_to_ned(rows[:, 1], rows[:, 2], rows[:, 3], *origin) if len(rows) else np.zeros((0, 3))
+        return TruthTrace(rows[:, 0], pos, rows[:, 4:7], rows[:, 7:11], rows[:, 11:14], origin)
