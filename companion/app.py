@@ -32,7 +32,7 @@ from companion.system import (AutopilotStatus, CommandSender, Telemetry, Telemet
 
 EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
 LATENCY_SAMPLES = 1 << 16
-MAX_AUTO_HORIZON_S = 0.2   # a longer TIMESYNC round trip is not trusted as latency
+MAX_AUTO_HORIZON_S = 0.2   # a longer measured horizon is not trusted as latency
 
 
 def build_controller(name: str, gains: MsmcConfig):
@@ -72,7 +72,7 @@ class Companion:
         self.gains = gains
         self.mission = mission
         self.controller = build_controller(options.controller, gains)
-        self.predictor = StatePredictor()
+        self.predictor = StatePredictor(rate_time_constant=cfg.rate_loop.time_constant)
         self.status = AutopilotStatus()
         self.flight = FlightSequence(mission, cfg, self.status)
         tl = cfg.telemetry
@@ -419,11 +419,11 @@ class Companion:
         omega_c = self.omega_c
         if kind == "control":
             ref = fl.reference(t)
-            horizon = self.latency_horizon()
+            horizon = self.latency_horizon(t)
             t_effect = t + horizon
             predicted = self.predictor.predict(state, t, t_effect, self.model_mass())
-            out = self.controller.step(t_effect, predicted, fl.reference(t_effect) if horizon > 0 else ref,
-                                       self.saturated)
+            out = self.controller.step(t_effect, self.predictor.settled(predicted),
+                                       fl.reference(t_effect) if horizon > 0 else ref, self.saturated)
             np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
             raw = self.cfg.thrust_model.to_normalised(out.thrust)
             lim = self.cfg.limits
@@ -473,14 +473,22 @@ class Companion:
         m_hat = getattr(self.controller, "m_hat", None)
         return float(m_hat) if m_hat is not None else float(self.controller.config.mass)
 
-    def latency_horizon(self) -> float:
-        """Seconds from a state sample to the moment its command acts on the vehicle."""
+    def latency_horizon(self, t_sample: float) -> float:
+        """Seconds from the state sample taken at autopilot time ``t_sample`` to the moment its command acts.
+
+        ``auto``: the sample's age now (TIMESYNC), half the round trip for the uplink and the
+        rate loop's delay inside the autopilot; 0 while the autopilot clock is not known to
+        run in real time (lockstep, a speed factor), where no wall-clock measure applies.
+        """
         link = self.cfg.link
         if link.latency_compensation == "fixed":
             return link.latency_s
-        if link.latency_compensation == "auto" and self.timesync.rtt_ns is not None:
-            return min(self.timesync.rtt_ns * 1e-9, MAX_AUTO_HORIZON_S)
-        return 0.0
+        ts = self.timesync
+        if link.latency_compensation == "off" or not ts.realtime:
+            return 0.0
+        age = ts.autopilot_time(time.monotonic_ns()) - t_sample
+        horizon = min(max(age, 0.0), MAX_AUTO_HORIZON_S) + 0.5e-9 * ts.rtt_ns + self.cfg.rate_loop.delay
+        return min(horizon, MAX_AUTO_HORIZON_S)
 
     def _send_live(self, t: float, kind: str) -> None:
         rec = self.record

@@ -78,8 +78,16 @@ class Link:
     command_retries: int = param(3, 0, 20)
     timesync_period: float = param(1.0, 0.1, 60.0, doc="TIMESYNC request period, s")
     latency_compensation: str = param("auto", choices=("auto", "fixed", "off"),
-                                      doc="predict the state over the link: auto = TIMESYNC round trip")
+                                      doc="predict the state to where the command acts: auto = from TIMESYNC")
     latency_s: float = param(0.0, 0.0, 0.5, doc="sample-to-effect delay with 'fixed', s")
+
+
+@dataclass(frozen=True)
+class RateLoop:
+    """PX4's closed body-rate loop as the companion sees it: a first-order lag after a delay."""
+
+    time_constant: float = param(0.05, 0.0, 1.0, doc="s, first-order lag of the rates behind the setpoint; 0 = none")
+    delay: float = param(0.015, 0.0, 0.2, doc="s from a setpoint's arrival at the autopilot to its effect")
 
 
 @dataclass(frozen=True)
@@ -108,6 +116,7 @@ class CompanionConfig:
     geofence: Geofence = field(default_factory=Geofence)
     telemetry: Telemetry = field(default_factory=Telemetry)
     link: Link = field(default_factory=Link)
+    rate_loop: RateLoop = field(default_factory=RateLoop)
     flight: Flight = field(default_factory=Flight)
 
 

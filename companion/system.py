@@ -31,6 +31,7 @@ MAV_FRAME_BODY_NED = 8
 MAV_FRAME_BODY_OFFSET_NED = 9
 LANDED_STATE_ON_GROUND = 1
 FORCE_DISARM_MAGIC = 21196
+REALTIME_TOLERANCE_NS = 2_000_000    # offsets of a real-time clock agree to the round trip plus this
 
 MSG_ODOMETRY = 331
 MSG_ATTITUDE_QUATERNION = 31
@@ -297,13 +298,16 @@ class TimeSync:
     """TIMESYNC offset of the autopilot's boot clock from our monotonic clock (ns).
 
     ``offset_ns`` = autopilot ns - our ns, from the reply with the smallest round trip
-    among the last ``window`` replies.
+    among the last ``window`` replies. ``realtime`` says whether the autopilot's clock runs
+    at the speed of ours (False in lockstep or at a simulation speed factor): only then does
+    the offset date a sample.
     """
 
     window: int = 10
     samples: list = field(default_factory=list)
     offset_ns: int | None = None
     rtt_ns: int | None = None
+    realtime: bool = False
 
     def on_reply(self, tc1: int, ts1: int, now_ns: int) -> None:
         rtt = now_ns - ts1
@@ -312,6 +316,9 @@ class TimeSync:
         self.samples.append((rtt, tc1 - (ts1 + now_ns) // 2))
         del self.samples[:-self.window]
         self.rtt_ns, self.offset_ns = min(self.samples)
+        offsets = [offset for _, offset in self.samples]
+        spread = max(offsets) - min(offsets)
+        self.realtime = len(self.samples) >= 3 and spread <= REALTIME_TOLERANCE_NS + max(r for r, _ in self.samples)
 
     def autopilot_time(self, now_ns: int) -> float | None:
         """The autopilot's time since boot [s] now, if an offset is known."""

@@ -398,3 +398,14 @@ def test_cli_bad_usage_exit_2_one_line(args, needle):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_timesync_tells_a_real_time_clock_from_lockstep():
+    from companion.system import TimeSync
+    real, fast = TimeSync(), TimeSync()
+    for k in range(5):
+        local = k * 1_000_000_000
+        real.on_reply(tc1=local + 5_000_000_000 + 100_000, ts1=local - 200_000, now_ns=local)  # offset 5 s, rtt 0.2 ms
+        fast.on_reply(tc1=20 * local + 1, ts1=local - 200_000, now_ns=local)                    # clock 20x ours
+    assert real.realtime and not fast.realtime
+    assert real.autopilot_time(10_000_000_000) == pytest.approx(15.0, abs=1e-3)

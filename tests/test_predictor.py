@@ -53,3 +53,30 @@ def test_history_wraps_without_losing_recent_commands():
         pred.record(0.01 * k, np.array([0.0, 0.0, float(k)]), G)
     out = pred.predict(state(), 0.49, 0.5, 1.0)
     assert out.omega[2] == pytest.approx(49.0)
+
+
+def test_first_order_rate_loop_lags_the_command():
+    tau = 0.05
+    pred = StatePredictor(G, rate_time_constant=tau)
+    pred.record(0.0, np.array([1.0, 0.0, 0.0]), G)
+    out = pred.predict(state(), 0.0, 0.1, mass=1.0)
+    lagged = 1.0 - np.exp(-0.1 / tau)
+    assert out.omega[0] == pytest.approx(lagged, rel=1e-9)
+    roll = mrp.quat_to_euler(mrp.mrp_to_quat(out.sigma))[0]
+    assert roll == pytest.approx(0.1 - tau * lagged, rel=1e-3)
+
+
+def test_settled_attitude_integrates_the_commanded_rate():
+    # For omega_dot = (omega_c - omega) / tau: d/dt (theta + tau omega) = omega_c, whatever omega(0) is.
+    tau = 0.05
+    pred = StatePredictor(G, rate_time_constant=tau)
+    pred.record(0.0, np.array([0.0, 0.8, 0.0]), G)
+    start = state(omega=(0.0, -0.5, 0.0))
+    before = mrp.quat_to_euler(mrp.mrp_to_quat(pred.settled(start).sigma))[1]
+    after = mrp.quat_to_euler(mrp.mrp_to_quat(pred.settled(pred.predict(start, 0.0, 0.07, 1.0)).sigma))[1]
+    assert after - before == pytest.approx(0.8 * 0.07, rel=2e-3)
+
+
+def test_no_rate_loop_model_leaves_the_state_alone():
+    s = state(omega=(0.3, 0.2, 0.1))
+    assert StatePredictor(G).settled(s) is s
