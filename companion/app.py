@@ -27,7 +27,7 @@ from companion.msmc import MsmcConfig, MsmcController
 from companion.predictor import StatePredictor
 from companion.settings import CompanionConfig
 from companion import system
-from companion.system import (AutopilotStatus, CommandSender, Telemetry, TelemetryLimits, TimeSync,
+from companion.system import (AutopilotStatus, CommandSender, ConsistentVelocity, Telemetry, TelemetryLimits, TimeSync,
                               is_autopilot_heartbeat)
 
 EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
@@ -77,7 +77,8 @@ class Companion:
         self.flight = FlightSequence(mission, cfg, self.status)
         tl = cfg.telemetry
         source = "attitude_position" if tl.source == "attitude_position" else "odometry"
-        self.telemetry = Telemetry(TelemetryLimits(tl.max_position, tl.max_speed, tl.max_rate), source)
+        self.telemetry = Telemetry(TelemetryLimits(tl.max_position, tl.max_speed, tl.max_rate), source,
+                                   velocity_filter=ConsistentVelocity(tl.velocity_from_position_s))
         self.timesync = TimeSync()
         self.stats = ErrorStats()
         self.log_path = new_log_path(options.log_dir)

@@ -63,6 +63,9 @@ class Telemetry:
     max_position: float = param(10000.0, 1.0, 1e6, doc="largest plausible |position|, m")
     max_speed: float = param(50.0, 1.0, 1000.0, doc="largest plausible |velocity|, m/s")
     max_rate: float = param(40.0, 1.0, 1000.0, doc="largest plausible |body rate|, rad/s")
+    velocity_from_position_s: float = param(0.5, 0.0, 10.0,
+                                            doc="blend PX4's velocity into the derivative of its position below "
+                                                "1/this [1/s] (ODOMETRY reset-aware); 0 = PX4's velocity as it is")
     other_streams_hz: float = param(2.0, 0.0, 1000.0,
                                     doc="cap for the fast streams we do not fly on (ATTITUDE, HIGHRES_IMU, "
                                         "GLOBAL_POSITION_INT, ...); 0 leaves PX4's rates alone")

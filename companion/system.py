@@ -31,7 +31,7 @@ MAV_FRAME_BODY_NED = 8
 MAV_FRAME_BODY_OFFSET_NED = 9
 LANDED_STATE_ON_GROUND = 1
 FORCE_DISARM_MAGIC = 21196
-REALTIME_TOLERANCE_NS = 2_000_000    # offsets of a real-time clock agree to the round trip plus this
+REALTIME_RATE_TOLERANCE = 0.05    # an autopilot clock within 5 % of our clock's rate counts as real time
 
 MSG_ODOMETRY = 331
 MSG_ATTITUDE_QUATERNION = 31
@@ -210,6 +210,43 @@ class TelemetryLimits:
     max_rate: float = 40.0
 
 
+class ConsistentVelocity:
+    """The estimate's velocity made consistent with its own position: v + LPF(d(position)/dt - v).
+
+    The error model of the paper assumes xi_dot = v. PX4's EKF2 on SIH breaks that: its
+    velocity output wanders up to 0.4 m/s from the derivative of its position output for
+    seconds, while the position stays within 0.1-0.2 m of the truth (docs/derivation.md,
+    "The estimate's velocity"). Below 1/``time_constant`` the derivative of the position
+    wins, above it PX4's velocity. A gap, a position reset or time running backwards
+    restarts the filter. 0 disables it. Times in autopilot seconds, NED.
+    """
+
+    MAX_GAP_S = 0.1
+
+    def __init__(self, time_constant: float):
+        self.time_constant = float(time_constant)
+        self.bias = np.zeros(3)
+        self._pos = np.zeros(3)
+        self._t = -math.inf
+        self._resets = -1
+
+    def __call__(self, t: float, pos: np.ndarray, vel: np.ndarray, resets: int = 0) -> np.ndarray:
+        """The consistent velocity [m/s] for the sample at ``t`` [s] (``resets``: the estimator's reset counter)."""
+        if self.time_constant <= 0.0:
+            return vel
+        dt = t - self._t
+        if resets != self._resets or not 0.0 < dt <= self.MAX_GAP_S:
+            self.bias[:] = 0.0
+        else:
+            gain = dt / (self.time_constant + dt)
+            for i in range(3):
+                self.bias[i] += gain * ((pos[i] - self._pos[i]) / dt - vel[i] - self.bias[i])
+        self._pos[:] = pos
+        self._t = t
+        self._resets = resets
+        return vel + self.bias
+
+
 @dataclass
 class Telemetry:
     """ODOMETRY, or ATTITUDE_QUATERNION + LOCAL_POSITION_NED, to a validated ``VehicleState``.
@@ -220,6 +257,7 @@ class Telemetry:
 
     limits: TelemetryLimits = field(default_factory=TelemetryLimits)
     source: str = "odometry"
+    velocity_filter: ConsistentVelocity = field(default_factory=lambda: ConsistentVelocity(0.0))
     state: VehicleState | None = None
     time: float = -math.inf
     rejected: dict = field(default_factory=dict)
@@ -237,7 +275,7 @@ class Telemetry:
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
-    def _accept(self, t: float, pos, vel, q, omega) -> bool:
+    def _accept(self, t: float, pos, vel, q, omega, resets: int = 0) -> bool:
         if not t > self.time:
             return self._reject("old timestamp")
         values = (*pos, *vel, *q, *omega)
@@ -256,7 +294,7 @@ class Telemetry:
             return self._reject("velocity out of range")
         if float(np.sqrt(w @ w)) > self.limits.max_rate:
             return self._reject("body rate out of range")
-        self.state = VehicleState(p, v, quat_to_mrp(quat / qn), w)
+        self.state = VehicleState(p, self.velocity_filter(t, p, v, resets), quat_to_mrp(quat / qn), w)
         self.time = t
         self.accepted += 1
         return True
@@ -272,7 +310,7 @@ class Telemetry:
                 if all(math.isfinite(v) for v in msg.q) and any(msg.q):
                     vel = tuple(quat_to_dcm(np.array(msg.q, dtype=np.float64)) @ np.array(vel))
             return self._accept(msg.time_usec * 1e-6, (msg.x, msg.y, msg.z), vel, msg.q,
-                                (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+                                (msg.rollspeed, msg.pitchspeed, msg.yawspeed), getattr(msg, "reset_counter", 0))
         if self.source != "attitude_position":
             return False
         if kind == "LOCAL_POSITION_NED":
@@ -295,31 +333,47 @@ class Telemetry:
 # -- time --------------------------------------------------------------------------------------
 @dataclass
 class TimeSync:
-    """TIMESYNC offset of the autopilot's boot clock from our monotonic clock (ns).
+    """TIMESYNC offset of the autopilot's boot clock from our monotonic clock (ns), with its drift.
 
     ``offset_ns`` = autopilot ns - our ns, from the reply with the smallest round trip
-    among the last ``window`` replies. ``realtime`` says whether the autopilot's clock runs
-    at the speed of ours (False in lockstep or at a simulation speed factor): only then does
-    the offset date a sample.
+    among the last ``window`` replies. The offsets of the window, fitted by a line against
+    our clock, give the autopilot clock's rate: PX4 SITL's clock runs about 0.5 % slow,
+    lockstep and speed factors run it at another speed altogether. ``realtime`` says
+    whether that rate is within ``REALTIME_RATE_TOLERANCE`` of ours; only then does
+    ``autopilot_time`` (the fitted line, extrapolated) date a sample.
     """
 
     window: int = 10
     samples: list = field(default_factory=list)
     offset_ns: int | None = None
     rtt_ns: int | None = None
+    drift: float = 0.0
     realtime: bool = False
+    _line: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def on_reply(self, tc1: int, ts1: int, now_ns: int) -> None:
         rtt = now_ns - ts1
         if rtt < 0 or tc1 <= 0:
             return
-        self.samples.append((rtt, tc1 - (ts1 + now_ns) // 2))
+        mid = (ts1 + now_ns) // 2
+        self.samples.append((rtt, tc1 - mid, mid))
         del self.samples[:-self.window]
-        self.rtt_ns, self.offset_ns = min(self.samples)
-        offsets = [offset for _, offset in self.samples]
-        spread = max(offsets) - min(offsets)
-        self.realtime = len(self.samples) >= 3 and spread <= REALTIME_TOLERANCE_NS + max(r for r, _ in self.samples)
+        self.rtt_ns, self.offset_ns, _ = min(self.samples)
+        if len(self.samples) < 3:
+            return
+        t = np.array([m for _, _, m in self.samples], dtype=np.float64)
+        offsets = np.array([o for _, o, _ in self.samples], dtype=np.float64)
+        t0 = t[-1]
+        slope, intercept = np.polyfit(t - t0, offsets, 1)
+        self.drift = float(slope)
+        self._line = (t0, float(intercept), float(slope))
+        self.realtime = abs(self.drift) < REALTIME_RATE_TOLERANCE
 
     def autopilot_time(self, now_ns: int) -> float | None:
         """The autopilot's time since boot [s] now, if an offset is known."""
-        return None if self.offset_ns is None else (now_ns + self.offset_ns) * 1e-9
+        if self.offset_ns is None:
+            return None
+        if not self.realtime:
+            return (now_ns + self.offset_ns) * 1e-9
+        t0, intercept, slope = self._line
+        return (now_ns + intercept + slope * (now_ns - t0)) * 1e-9

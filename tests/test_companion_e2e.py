@@ -22,7 +22,7 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tools"))
 
-from fly_mock import fly  # noqa: E402
+from fly_mock import companion_config, fly  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -32,15 +32,16 @@ PARAMETER_ERROR = "mass_initial = 0.8\ninertia_initial = [0.02, 0.02, 0.024]\n"
 
 
 def _config(tmp_path, msmc: str = "", replace: tuple[str, str] | None = None) -> str:
-    """config/companion.toml with extra [msmc] keys and one optional text replacement."""
-    text = (REPO / "config" / "companion.toml").read_text()
-    if msmc:
-        text += "\n[msmc]\n" + msmc
+    """config/companion.toml with the paper's gains, extra [msmc] keys and one optional text replacement.
+
+    These flights reproduce the paper over MAVLink on its ideal vehicle, so they fly the gains of
+    config/controller.toml rather than the companion's flight gains for PX4 (docs/derivation.md).
+    """
+    path = companion_config(tmp_path / "companion.toml", msmc, flight_gains=False)
     if replace is not None:
+        text = path.read_text()
         assert replace[0] in text
-        text = text.replace(*replace)
-    path = tmp_path / "companion.toml"
-    path.write_text(text)
+        path.write_text(text.replace(*replace))
     return str(path)
 
 

@@ -402,10 +402,14 @@ def test_cli_bad_usage_exit_2_one_line(args, needle):
 
 def test_timesync_tells_a_real_time_clock_from_lockstep():
     from companion.system import TimeSync
-    real, fast = TimeSync(), TimeSync()
-    for k in range(5):
+    real, slow, fast = TimeSync(), TimeSync(), TimeSync()
+    for k in range(1, 6):
         local = k * 1_000_000_000
-        real.on_reply(tc1=local + 5_000_000_000 + 100_000, ts1=local - 200_000, now_ns=local)  # offset 5 s, rtt 0.2 ms
-        fast.on_reply(tc1=20 * local + 1, ts1=local - 200_000, now_ns=local)                    # clock 20x ours
-    assert real.realtime and not fast.realtime
-    assert real.autopilot_time(10_000_000_000) == pytest.approx(15.0, abs=1e-3)
+        mid = local - 100_000                                      # replies after a 0.2 ms round trip
+        real.on_reply(tc1=mid + 5_000_000_000, ts1=local - 200_000, now_ns=local)      # offset 5 s
+        slow.on_reply(tc1=int(0.995 * mid) + 5_000_000_000, ts1=local - 200_000, now_ns=local)  # PX4 SITL: 0.5 % slow
+        fast.on_reply(tc1=20 * mid, ts1=local - 200_000, now_ns=local)                  # lockstep: 20x ours
+    assert real.realtime and slow.realtime and not fast.realtime
+    assert real.autopilot_time(10_000_000_000) == pytest.approx(15.0, abs=1e-6)
+    assert slow.autopilot_time(10_000_000_000) == pytest.approx(0.995 * 10.0 + 5.0, abs=1e-4)
+    assert slow.drift == pytest.approx(-0.005, abs=1e-6)

@@ -236,16 +236,15 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     import tempfile
 
     from companion.mrp import mrp_relative
-    from fly_mock import fly
+    from fly_mock import companion_config, fly
 
     vehicle = load_vehicle("default")
     mass = vehicle.mass * (1.0 + case.mass_error)
     inertia = [float(v) for v in vehicle.inertia * (1.0 + case.inertia_error)]
     with tempfile.TemporaryDirectory(prefix="compare_mavlink_") as tmp:
         tmp = Path(tmp)
-        cfg = tmp / "companion.toml"
-        cfg.write_text((ROOT / "config" / "companion.toml").read_text()
-                       + f"\n[msmc]\nmass_initial = {mass!r}\ninertia_initial = {inertia!r}\n")
+        cfg = companion_config(tmp / "companion.toml", f"mass_initial = {mass!r}\ninertia_initial = {inertia!r}\n",
+                               flight_gains=False)
         mock_args = ["--lockstep", "--lockstep-period", repr(1.0 / MAVLINK_RATE_HZ), "--latency", repr(case.latency_s),
                      "--disturbance", case.disturbance, "--seed", str(case.seed)]
         companion_args = ["--controller", VARIANTS[case.controller][0], "--rate", repr(MAVLINK_RATE_HZ),

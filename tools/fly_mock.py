@@ -26,6 +26,22 @@ sys.path.insert(0, str(REPO / "tools"))
 sys.path.insert(0, str(REPO))
 
 
+def companion_config(path: Path, msmc: str = "", base: Path | None = None, flight_gains: bool = True) -> Path:
+    """Write ``base`` (default config/companion.toml) to ``path`` with ``msmc`` (TOML lines) added to its [msmc].
+
+    ``flight_gains=False`` drops the base's own [msmc] overrides (the last table of the file),
+    so that the MSMC flies the paper's gains of config/controller.toml.
+    """
+    text = (base or REPO / "config" / "companion.toml").read_text()
+    header = "\n[msmc]\n"
+    if not flight_gains and header in text:
+        text = text[:text.index(header) + len(header)]
+    if msmc:
+        text = text.replace(header, header + msmc.rstrip("\n") + "\n", 1) if header in text else text + header + msmc
+    path.write_text(text)
+    return path
+
+
 def free_udp_ports(count: int) -> list[int]:
     """``count`` distinct UDP ports on loopback that were free a moment ago."""
     socks, ports = [], []
