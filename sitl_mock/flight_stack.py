@@ -10,15 +10,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 
 from companion.mrp import mrp_to_quat, quat_to_euler
+from companion.px4 import Mode
+from pymavlink.dialects.v20.common import (MAV_RESULT_ACCEPTED as ACCEPTED, MAV_RESULT_DENIED as DENIED,
+                                           MAV_RESULT_FAILED as FAILED,
+                                           MAV_RESULT_TEMPORARILY_REJECTED as TEMPORARILY_REJECTED,
+                                           MAV_RESULT_UNSUPPORTED as UNSUPPORTED)
 from sitl_mock import control
 from sitl_mock.params import Parameters
 
-ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 FORCE_MAGIC = 21196
 ON_GROUND, IN_AIR, TAKEOFF_STATE, LANDING_STATE = 1, 2, 3, 4
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
@@ -27,27 +30,6 @@ LAND_TRIGGER_TIME = 1.0
 LAND_ROT_MAX = math.radians(20.0)
 LAND_VZ_MAX = 0.25
 MULTIROTOR_TYPES = (2, 3, 4, 13, 14, 15)
-
-
-class Mode(Enum):
-    """PX4 navigation states the mock flies, with (main, sub) custom mode."""
-
-    HOLD = (4, 3)
-    POSCTL = (3, 0)
-    OFFBOARD = (6, 0)
-    LAND = (4, 6)
-    RTL = (4, 5)
-    TAKEOFF = (4, 2)
-
-    @property
-    def custom_mode(self) -> int:
-        main, sub = self.value
-        return (sub << 24) | (main << 16)
-
-    @property
-    def label(self) -> str:
-        return {"HOLD": "Hold", "POSCTL": "Position", "OFFBOARD": "Offboard", "LAND": "Land",
-                "RTL": "Return", "TAKEOFF": "Takeoff"}[self.name]
 
 
 def mode_from_px4(main: int, sub: int) -> Mode | None:

@@ -27,13 +27,14 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tools"))
 
 from fly_mock import free_udp_ports  # noqa: E402,F401  (one home for the port picker)
-OFFBOARD, POSCTL, HOLD, LAND, RTL, TAKEOFF = 393216, 196608, 50593792, 100925440, 84148224, 33816576
-ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+from companion.px4 import Mode, split_custom_mode as px4_main_mode  # noqa: E402,F401
+from pymavlink.dialects.v20.common import (MAV_RESULT_ACCEPTED as ACCEPTED, MAV_RESULT_DENIED as DENIED,  # noqa: E402,F401
+                                           MAV_RESULT_FAILED as FAILED,
+                                           MAV_RESULT_TEMPORARILY_REJECTED as TEMPORARILY_REJECTED,
+                                           MAV_RESULT_UNSUPPORTED as UNSUPPORTED)
 
-
-def px4_main_mode(custom_mode: int) -> tuple[int, int]:
-    """(main, sub) of a PX4 custom_mode."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+OFFBOARD, POSCTL, HOLD, LAND, RTL, TAKEOFF = (m.custom_mode for m in (Mode.OFFBOARD, Mode.POSCTL, Mode.HOLD,
+                                                                      Mode.LAND, Mode.RTL, Mode.TAKEOFF))
 
 
 class Client:
