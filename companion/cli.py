@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from companion.app import Companion, Options
         from companion.config import ConfigError
+        from companion.controllers import companion_controller
         from companion.link import LinkError
         from companion.mission import load_mission
         from companion.settings import load_settings
@@ -105,13 +106,14 @@ def main(argv: list[str] | None = None) -> int:
             link = (dataclasses.replace(cfg.link, latency_compensation=mode) if mode in ("auto", "off") else
                     dataclasses.replace(cfg.link, latency_compensation="fixed", latency_s=float(mode)))
             cfg = dataclasses.replace(cfg, link=link)
+        controller = companion_controller(args.controller, gains)
     except ConfigError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    options = Options(connect=args.connect, controller=args.controller, mission_name=args.mission, rate=args.rate, log_dir=args.log_dir,
+    options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=args.log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
                       live_udp=args.live_udp, quiet=args.quiet)
-    app = Companion(options, cfg, gains, mission)
+    app = Companion(options, cfg, controller, mission)
     try:
         return app.run()
     except LinkError as exc:

@@ -10,14 +10,46 @@ the cascade's torque authority; other keywords replace fields of the config tabl
 from __future__ import annotations
 
 import dataclasses
+from typing import Protocol, runtime_checkable
 
 from companion import config
 from companion.cascade import CascadeConfig, CascadeController, torque_scale_of
 from companion.config import ConfigError
 from companion.geometric import GeometricConfig, GeometricController
-from companion.msmc import MsmcConfig, MsmcController
+from companion.msmc import ControlOutput, MsmcConfig, MsmcController
+from companion.state import Reference, VehicleState
 
 CONTROLLERS = ("msmc", "cascade", "geometric")
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A pure controller: state and reference in, ``ControlOutput`` out; no I/O, no clock.
+
+    ``t`` [s] is any monotonic clock; ``actuator_saturated`` says the previous output was clipped.
+    """
+
+    name: str
+
+    def step(self, t: float, state: VehicleState, ref: Reference,
+             actuator_saturated: bool = False) -> ControlOutput: ...
+
+    def reset(self) -> None: ...
+
+
+def model_mass(controller: Controller) -> float:
+    """The mass [kg] a controller flies with: its estimate m_hat, or a baseline's model mass."""
+    m_hat = getattr(controller, "m_hat", None)
+    return float(m_hat) if m_hat is not None else float(controller.config.mass)
+
+
+def companion_controller(name: str, gains: MsmcConfig) -> Controller:
+    """The companion's controller ``name``: the MSMC with ``gains``, or a baseline whose model mass,
+    inertia and thrust limit are the MSMC's initial values."""
+    if name == "msmc":
+        return MsmcController(gains)
+    return make_controller(name, mass=gains.mass_initial, inertia=gains.inertia_initial,
+                           thrust_max=gains.thrust_max)
 
 
 def _vehicle_fields(name: str, vehicle) -> dict:
@@ -31,7 +63,7 @@ def _vehicle_fields(name: str, vehicle) -> dict:
 
 
 def make_controller(name: str, config_path=None, *, mass: float | None = None, inertia=None, vehicle=None,
-                    table: str | None = None, **fields):
+                    table: str | None = None, **fields) -> Controller:
     """A fresh controller ``name`` (one of CONTROLLERS) from table ``table`` (default: ``name``) of ``config_path``."""
     if name not in CONTROLLERS:
         raise ConfigError(f"controller must be one of {', '.join(CONTROLLERS)}, got {name!r}")

@@ -15,31 +15,90 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import Enum, StrEnum
 
 import numpy as np
 
 from companion.mission import Mission
 from companion.mrp import mrp_to_dcm
+from companion.px4 import Mode
 from companion.settings import CompanionConfig
 from companion.state import Reference, VehicleState
 from companion.system import LANDED_STATE_ON_GROUND, AutopilotStatus
 from companion.trajectory import Hold, Line, Trajectory
 
-PHASES = ("waiting", "ready", "streaming", "offboard_requested", "arming", "takeoff", "mission", "landing",
-          "landed", "disarming", "aborting", "done")
-PHASE_CODES = {name: i for i, name in enumerate(PHASES)}
-FLYING = ("takeoff", "mission", "landing")
-ARMED_PHASES = FLYING + ("landed", "disarming")
-STREAMING_PHASES = ("streaming", "offboard_requested", "arming") + ARMED_PHASES
+
+
+class Phase(StrEnum):
+    """Phases of the flight, in order; ``code`` is the number in the log (docs/companion.md)."""
+
+    WAITING = "waiting"
+    READY = "ready"
+    STREAMING = "streaming"
+    OFFBOARD_REQUESTED = "offboard_requested"
+    ARMING = "arming"
+    TAKEOFF = "takeoff"
+    MISSION = "mission"
+    LANDING = "landing"
+    LANDED = "landed"
+    DISARMING = "disarming"
+    ABORTING = "aborting"
+    DONE = "done"
+
+    @property
+    def code(self) -> int:
+        return _PHASE_CODES[self]
+
+
+PHASES = tuple(Phase)
+_PHASE_CODES = {phase: code for code, phase in enumerate(PHASES)}
+FLYING = (Phase.TAKEOFF, Phase.MISSION, Phase.LANDING)
+ARMED_PHASES = FLYING + (Phase.LANDED, Phase.DISARMING)
+STREAMING_PHASES = (Phase.STREAMING, Phase.OFFBOARD_REQUESTED, Phase.ARMING) + ARMED_PHASES
 SETTLE_ON_GROUND = 2.0
+
+
+class ActionKind(Enum):
+    """What the shell does with an ``Action``."""
+
+    EVENT = "event"          # a phase line (value: the event name)
+    SAY = "say"              # an operator line (value: the text)
+    COMMAND = "command"      # a PX4 command (value: a ``Command``)
+    FINISH = "finish"        # the end of the flight (value: the exit code)
+
+
+class Command(StrEnum):
+    """The PX4 commands the sequence asks for."""
+
+    OFFBOARD = "offboard"
+    HOLD = "hold"
+    LAND = "land"
+    ARM = "arm"
+    DISARM = "disarm"
+
+    @property
+    def mode(self) -> Mode | None:
+        """The PX4 mode a mode command asks for (None for arm and disarm)."""
+        return _COMMAND_MODES.get(self)
+
+
+_COMMAND_MODES = {Command.OFFBOARD: Mode.OFFBOARD, Command.HOLD: Mode.HOLD, Command.LAND: Mode.LAND}
+_MODE_COMMANDS = {mode: command for command, mode in _COMMAND_MODES.items()}
+
+
+class SetpointKind(Enum):
+    """What the control loop streams."""
+
+    IDLE = "idle"            # zero rates and thrust
+    CONTROL = "control"      # the controller's output
+    CUT = "cut"              # zero rates, the touch-down thrust ramping to 0
 
 
 @dataclass(frozen=True)
 class Action:
-    """``kind``: "event" (a phase line), "say" (an operator line), "command" (hold, land,
-    offboard, arm, disarm) or "finish" (``value`` = exit code)."""
+    """One output of the sequence: ``kind`` and its ``value`` (see ``ActionKind``)."""
 
-    kind: str
+    kind: ActionKind
     value: object
 
 
@@ -49,8 +108,8 @@ def landing_segments(start, ground_z: float, yaw: float, speed: float) -> list:
     bottom = np.array([start[0], start[1], ground_z])
     height = max(ground_z - start[2], 0.0)
     duration = max(1.875 * height / speed, 2.0)
-    return [Line(start, bottom, duration, yaw, None, 5, phase="landing"),
-            Hold(bottom, SETTLE_ON_GROUND, yaw, phase="landed")]
+    return [Line(start, bottom, duration, yaw, None, 5, phase=Phase.LANDING),
+            Hold(bottom, SETTLE_ON_GROUND, yaw, phase=Phase.LANDED)]
 
 
 def mission_trajectory(mission: Mission, land_speed: float) -> Trajectory:
@@ -70,7 +129,7 @@ class FlightSequence:
         self.mission = mission
         self.cfg = cfg
         self.status = status
-        self.phase = "waiting"
+        self.phase = Phase.WAITING
         self.streaming = False
         self.exit_code: int | None = None
         self.result_code = 0
@@ -91,27 +150,27 @@ class FlightSequence:
         self._first_command_t = -math.inf
         self._first_command_wall = 0.0
         self._attempts = 0
-        self._abort_mode: str | None = None
+        self._abort_mode: Mode | None = None
         self._abort_wait_disarm = False
         self._abort_deadline = math.inf
 
     # -- helpers ---------------------------------------------------------------------------
-    def _set_phase(self, phase: str, actions: list, event: str | None = None) -> None:
+    def _set_phase(self, phase: Phase, actions: list, event: str | None = None) -> None:
         self.phase = phase
         self._phase_start_t = self.t_last
         if event:
-            actions.append(Action("event", event))
+            actions.append(Action(ActionKind.EVENT, event))
 
     def _finish(self, code: int, reason: str, actions: list) -> list:
         self.streaming = False
         if self.exit_code is None:
             self.exit_code = code
             self.reason = reason
-            self.phase = "done"
-            actions.append(Action("finish", code))
+            self.phase = Phase.DONE
+            actions.append(Action(ActionKind.FINISH, code))
         return actions
 
-    def _command(self, name: str, now: float, actions: list, first: bool = True) -> None:
+    def _command(self, command: Command, now: float, actions: list, first: bool = True) -> None:
         self._command_wall = now
         self._command_t = self.t_last
         if first:
@@ -119,7 +178,7 @@ class FlightSequence:
             self._first_command_t = self.t_last
             self._attempts = 0
         self._attempts += 1
-        actions.append(Action("command", name))
+        actions.append(Action(ActionKind.COMMAND, command))
 
     def height(self) -> float:
         """Height of the vehicle above the take-off point [m] (0 before take-off)."""
@@ -131,13 +190,13 @@ class FlightSequence:
         return 0.0 if self.t0 is None else t - self.t0
 
     @property
-    def setpoint_kind(self) -> str:
-        """"idle" (zero rates and thrust), "control" (the controller) or "cut" (thrust ramp to 0)."""
+    def setpoint_kind(self) -> SetpointKind:
+        """What the next setpoint is, from the phase."""
         if self.phase in FLYING:
-            return "control"
-        if self.phase == "landed":
-            return "cut"
-        return "idle"
+            return SetpointKind.CONTROL
+        if self.phase == Phase.LANDED:
+            return SetpointKind.CUT
+        return SetpointKind.IDLE
 
     def cut_fraction(self, t: float) -> float:
         """Share of the touch-down thrust still commanded during the cut [0, 1]."""
@@ -154,11 +213,11 @@ class FlightSequence:
     def start(self, now: float) -> list:
         """The operator confirmed (or --yes): stream setpoints, then switch and arm."""
         actions: list = []
-        if self.phase != "ready":
+        if self.phase != Phase.READY:
             return actions
         self.streaming = True
         self._stream_start_t = self.t_last
-        self._set_phase("streaming", actions, "streaming")
+        self._set_phase(Phase.STREAMING, actions, "streaming")
         return actions
 
     def interrupt(self, now: float) -> list:
@@ -169,21 +228,21 @@ class FlightSequence:
         if self.exit_code is not None:
             return actions
         if self.interrupts >= 2:
-            actions.append(Action("say", "second interrupt: commanding PX4 Land and exiting"))
+            actions.append(Action(ActionKind.SAY, "second interrupt: commanding PX4 Land and exiting"))
             if self.status.armed:
-                actions.append(Action("command", "land"))
+                actions.append(Action(ActionKind.COMMAND, Command.LAND))
             return self._finish(1, "interrupted twice", actions)
-        if self.phase in ("takeoff", "mission"):
-            actions.append(Action("say", "interrupt: landing under control here (interrupt again for PX4 Land)"))
+        if self.phase in (Phase.TAKEOFF, Phase.MISSION):
+            actions.append(Action(ActionKind.SAY, "interrupt: landing under control here (interrupt again for PX4 Land)"))
             self._controlled_landing(actions)
-        elif self.phase in ("landing", "landed", "disarming"):
-            actions.append(Action("say", "interrupt: already landing; will disarm and exit"))
-        elif self.phase == "aborting":
+        elif self.phase in (Phase.LANDING, Phase.LANDED, Phase.DISARMING):
+            actions.append(Action(ActionKind.SAY, "interrupt: already landing; will disarm and exit"))
+        elif self.phase == Phase.ABORTING:
             return self._finish(1, "interrupted while aborting", actions)
         else:
             if self.status.armed:
-                actions.append(Action("command", "disarm"))
-            actions.append(Action("say", "interrupt before take-off: stopping"))
+                actions.append(Action(ActionKind.COMMAND, Command.DISARM))
+            actions.append(Action(ActionKind.SAY, "interrupt before take-off: stopping"))
             return self._finish(1, "interrupted before take-off", actions)
         return actions
 
@@ -192,21 +251,21 @@ class FlightSequence:
         self.trajectory = Trajectory(landing_segments(self.state.position, self.ground_z, yaw,
                                                       self.cfg.flight.land_speed))
         self.t0 = self.t_last
-        if self.phase != "landing":
-            self._set_phase("landing", actions, "landing")
+        if self.phase != Phase.LANDING:
+            self._set_phase(Phase.LANDING, actions, "landing")
 
-    def _abort_to_px4(self, mode: str, why: str, now: float, actions: list, wait_disarm: bool = False) -> list:
-        """Stop setpoints at once and hand the vehicle to PX4 ``mode`` (HOLD or LAND)."""
+    def _abort_to_px4(self, mode: Mode, why: str, now: float, actions: list, wait_disarm: bool = False) -> list:
+        """Stop setpoints at once and hand the vehicle to PX4 ``mode`` (Hold or Land)."""
         self.streaming = False
         self.result_code = 1
         self.reason = why
-        actions.append(Action("say", f"{why}: stopped control, commanding PX4 {mode}"))
+        actions.append(Action(ActionKind.SAY, f"{why}: stopped control, commanding PX4 {mode.name}"))
         self._abort_mode = mode
         self._abort_wait_disarm = wait_disarm
         self._abort_deadline = now + (self.cfg.flight.abort_timeout if wait_disarm
                                       else max(3 * self.cfg.flight.mode_timeout, 10.0))
-        self.phase = "aborting"
-        self._command(mode.lower(), now, actions)
+        self.phase = Phase.ABORTING
+        self._command(_MODE_COMMANDS[mode], now, actions)
         return actions
 
     # -- inputs ----------------------------------------------------------------------------
@@ -216,31 +275,31 @@ class FlightSequence:
         st = self.status
         if self.exit_code is not None:
             return actions
-        if self.phase == "offboard_requested" and st.in_offboard:
-            self._set_phase("arming", actions, "offboard")
-            self._command("arm", now, actions)
+        if self.phase == Phase.OFFBOARD_REQUESTED and st.in_offboard:
+            self._set_phase(Phase.ARMING, actions, "offboard")
+            self._command(Command.ARM, now, actions)
             return actions
-        if self.phase in ("arming",) + ARMED_PHASES and not st.in_offboard:
-            actions.append(Action("say", f"vehicle left OFFBOARD (now {st.mode}): operator or failsafe "
+        if self.phase in (Phase.ARMING,) + ARMED_PHASES and not st.in_offboard:
+            actions.append(Action(ActionKind.SAY, f"vehicle left OFFBOARD (now {st.mode}): operator or failsafe "
                                          "override, yielding control"))
             return self._finish(1, f"override: mode changed to {st.mode}", actions)
-        if self.phase == "arming" and st.armed:
+        if self.phase == Phase.ARMING and st.armed:
             self._start_flight(actions)
             return actions
         if self.phase in FLYING and not st.armed:
-            actions.append(Action("say", "the vehicle disarmed in flight"))
+            actions.append(Action(ActionKind.SAY, "the vehicle disarmed in flight"))
             return self._finish(1, "disarmed by the vehicle", actions)
-        if self.phase in ("landed", "disarming") and not st.armed:
-            actions.append(Action("event", "disarmed"))
+        if self.phase in (Phase.LANDED, Phase.DISARMING) and not st.armed:
+            actions.append(Action(ActionKind.EVENT, "disarmed"))
             return self._finish(self.result_code, self.reason or "mission completed", actions)
-        if self.phase == "aborting":
+        if self.phase == Phase.ABORTING:
             reached = st.is_mode(self._abort_mode)
             if self._abort_wait_disarm:
                 if not st.armed:
-                    actions.append(Action("event", "disarmed"))
+                    actions.append(Action(ActionKind.EVENT, "disarmed"))
                     return self._finish(1, self.reason, actions)
             elif reached:
-                actions.append(Action("say", f"PX4 is in {st.mode}"))
+                actions.append(Action(ActionKind.SAY, f"PX4 is in {st.mode}"))
                 return self._finish(1, self.reason, actions)
         return actions
 
@@ -252,14 +311,15 @@ class FlightSequence:
         offset[2] = self.home[2] - self.mission.ground_height
         self.trajectory = self.trajectory.translated(offset)
         self.t0 = self.t_last
-        actions.append(Action("event", "armed"))
-        self._set_phase(self.trajectory.phase_at(0.0), actions, self.trajectory.phase_at(0.0))
+        actions.append(Action(ActionKind.EVENT, "armed"))
+        first = Phase(self.trajectory.phase_at(0.0))
+        self._set_phase(first, actions, first)
 
     def on_command_result(self, name: str, result: int | None, now: float) -> list:
         """A final COMMAND_ACK result (None = none after every retry); modes are confirmed from heartbeats."""
         actions: list = []
         if result not in (0, None):
-            actions.append(Action("say", f"PX4 answered {name} with result {result}"))
+            actions.append(Action(ActionKind.SAY, f"PX4 answered {name} with result {result}"))
         return actions
 
     def on_state(self, t: float, state: VehicleState, now: float) -> list:
@@ -270,55 +330,55 @@ class FlightSequence:
         self.last_state_wall = now
         if self.exit_code is not None:
             return actions
-        if self.phase == "waiting":
-            self._set_phase("ready", actions)
-        elif self.phase == "streaming":
+        if self.phase == Phase.WAITING:
+            self._set_phase(Phase.READY, actions)
+        elif self.phase == Phase.STREAMING:
             if t - self._stream_start_t >= self.cfg.flight.stream_before:
-                self.phase = "offboard_requested"
-                self._command("offboard", now, actions)
+                self.phase = Phase.OFFBOARD_REQUESTED
+                self._command(Command.OFFBOARD, now, actions)
         elif self.phase in FLYING:
             self._supervise(t, state, now, actions)
-        elif self.phase in ("offboard_requested", "arming", "disarming"):
+        elif self.phase in (Phase.OFFBOARD_REQUESTED, Phase.ARMING, Phase.DISARMING):
             if t - self._command_t >= self.cfg.flight.mode_timeout:
                 self._retry(now, actions)
-        elif self.phase == "landed":
+        elif self.phase == Phase.LANDED:
             since = t - self._phase_start_t
             ground_known = self.status.landed_state == LANDED_STATE_ON_GROUND or self.status.landed_state == 0
             if since >= self.cfg.flight.thrust_cut and (ground_known or since >= self.cfg.flight.thrust_cut + 3.0):
-                self.phase = "disarming"
-                self._command("disarm", now, actions)
+                self.phase = Phase.DISARMING
+                self._command(Command.DISARM, now, actions)
         return actions
 
     def _supervise(self, t: float, state: VehicleState, now: float, actions: list) -> None:
         cfg = self.cfg
         fence = cfg.geofence
         rel = state.position - self.home
-        if fence.enabled and self.phase != "landing" and (np.any(rel < fence.min) or np.any(rel > fence.max)):
+        if fence.enabled and self.phase != Phase.LANDING and (np.any(rel < fence.min) or np.any(rel > fence.max)):
             why = f"geofence crossed at {np.array2string(rel, precision=1)} m from home"
             if fence.action == "px4_land":
-                self._abort_to_px4("LAND", why, now, actions, wait_disarm=True)
+                self._abort_to_px4(Mode.LAND, why, now, actions, wait_disarm=True)
                 return
-            actions.append(Action("say", f"{why}: landing under control"))
+            actions.append(Action(ActionKind.SAY, f"{why}: landing under control"))
             self.result_code = 1
             self.reason = "geofence"
             self._controlled_landing(actions)
             return
         tilt = math.degrees(math.acos(min(1.0, max(-1.0, float(mrp_to_dcm(state.sigma)[2, 2])))))
         if tilt > cfg.limits.tilt_abort_deg:
-            self._abort_to_px4("LAND", f"tilt {tilt:.0f} deg above the limit {cfg.limits.tilt_abort_deg:g}",
+            self._abort_to_px4(Mode.LAND, f"tilt {tilt:.0f} deg above the limit {cfg.limits.tilt_abort_deg:g}",
                                now, actions, wait_disarm=True)
             return
         tm = self.mission_time(t)
-        ref_phase = self.trajectory.phase_at(tm)
+        ref_phase = Phase(self.trajectory.phase_at(tm))
         if ref_phase in FLYING and ref_phase != self.phase:
             self._set_phase(ref_phase, actions, ref_phase)
-        if self.phase == "landing" and (ref_phase == "landed" or tm >= self.trajectory.duration):
+        if self.phase == Phase.LANDING and (ref_phase == Phase.LANDED or tm >= self.trajectory.duration):
             speed = float(np.sqrt(state.velocity @ state.velocity))
             on_ground = (self.height() <= cfg.flight.touchdown_height and speed <= cfg.flight.touchdown_speed)
             if on_ground or self.status.landed_state == LANDED_STATE_ON_GROUND:
-                self._set_phase("landed", actions, "landed")
+                self._set_phase(Phase.LANDED, actions, "landed")
             elif tm > self.trajectory.duration + 10.0:
-                self._abort_to_px4("LAND", "touch-down not detected", now, actions, wait_disarm=True)
+                self._abort_to_px4(Mode.LAND, "touch-down not detected", now, actions, wait_disarm=True)
 
     def tick(self, now: float) -> list:
         """Wall-clock supervision: stale telemetry, lost heartbeat, command timeouts."""
@@ -336,10 +396,10 @@ class FlightSequence:
                 why = f"no autopilot heartbeat for {hb_age:.1f} s"
             if why is not None:
                 if not st.armed:
-                    actions.append(Action("say", f"{why}: stopped control (vehicle disarmed)"))
+                    actions.append(Action(ActionKind.SAY, f"{why}: stopped control (vehicle disarmed)"))
                     self.result_code = 1
                     return self._finish(1, why, actions)
-                mode = "HOLD" if self.height() > fl.low_altitude else "LAND"
+                mode = Mode.HOLD if self.height() > fl.low_altitude else Mode.LAND
                 return self._abort_to_px4(mode, why, now, actions)
         if now - self._command_wall < fl.mode_timeout:
             return actions
@@ -348,27 +408,27 @@ class FlightSequence:
     def _retry(self, now: float, actions: list) -> list:
         """Re-issue a mode/arm/disarm request that the heartbeat has not confirmed yet."""
         fl, st = self.cfg.flight, self.status
-        if self.phase == "offboard_requested":
+        if self.phase == Phase.OFFBOARD_REQUESTED:
             if self._attempts >= 3:
-                actions.append(Action("say", "PX4 did not switch to OFFBOARD"))
+                actions.append(Action(ActionKind.SAY, "PX4 did not switch to OFFBOARD"))
                 return self._finish(1, "OFFBOARD refused", actions)
-            self._command("offboard", now, actions, first=False)
-        elif self.phase == "arming":
+            self._command(Command.OFFBOARD, now, actions, first=False)
+        elif self.phase == Phase.ARMING:
             if max(now - self._first_command_wall, self.t_last - self._first_command_t) > fl.arm_timeout:
-                actions.append(Action("say", f"PX4 did not arm within {fl.arm_timeout:g} s"))
+                actions.append(Action(ActionKind.SAY, f"PX4 did not arm within {fl.arm_timeout:g} s"))
                 return self._finish(1, "arming refused", actions)
-            self._command("arm", now, actions, first=False)
-        elif self.phase == "disarming":
+            self._command(Command.ARM, now, actions, first=False)
+        elif self.phase == Phase.DISARMING:
             if max(now - self._first_command_wall, self.t_last - self._first_command_t) > fl.disarm_timeout:
-                actions.append(Action("say", "PX4 did not disarm; it will disarm itself on the ground"))
+                actions.append(Action(ActionKind.SAY, "PX4 did not disarm; it will disarm itself on the ground"))
                 return self._finish(1, "disarm not confirmed", actions)
-            self._command("disarm", now, actions, first=False)
-        elif self.phase == "aborting":
+            self._command(Command.DISARM, now, actions, first=False)
+        elif self.phase == Phase.ABORTING:
             if now > self._abort_deadline:
-                actions.append(Action("say", f"PX4 did not confirm {self._abort_mode}; exiting"))
+                actions.append(Action(ActionKind.SAY, f"PX4 did not confirm {self._abort_mode.name}; exiting"))
                 return self._finish(1, self.reason, actions)
             if not st.is_mode(self._abort_mode):
-                self._command(self._abort_mode.lower(), now, actions, first=False)
+                self._command(_MODE_COMMANDS[self._abort_mode], now, actions, first=False)
         return actions
 
 
@@ -377,16 +437,14 @@ class ErrorStats:
     """RMS and maximum of the position error norm [m], per phase."""
 
     def __post_init__(self):
-        self.sums: dict[str, list] = {}
+        self.sums: dict[Phase, list] = {}
 
-    def add(self, phase: str, error: float) -> None:
+    def add(self, phase: Phase, error: float) -> None:
         acc = self.sums.setdefault(phase, [0, 0.0, 0.0])
         acc[0] += 1
         acc[1] += error * error
         acc[2] = max(acc[2], error)
 
-    def table(self) -> list[tuple[str, int, float, float]]:
+    def table(self) -> list[tuple[Phase, int, float, float]]:
         """(phase, samples, rms, max) in flight order."""
-        order = {p: i for i, p in enumerate(PHASES)}
-        return [(p, n, math.sqrt(s / n), m) for p, (n, s, m) in
-                sorted(self.sums.items(), key=lambda kv: order.get(kv[0], 99))]
+        return [(p, n, math.sqrt(s / n), m) for p, (n, s, m) in sorted(self.sums.items(), key=lambda kv: kv[0].code)]

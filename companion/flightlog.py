@@ -8,21 +8,25 @@ Writes go to a buffer that ``maybe_flush`` empties at least once a second.
 Controller signals: one DEBUG_FLOAT_ARRAY per control step, name "MSMC",
 array_id 1, time_usec = the autopilot's timestamp of the telemetry used [us since
 boot]; ``data`` holds the fields of ``CONTROL_LAYOUT`` in order. Phase changes are
-NAMED_VALUE_FLOAT "phase" with the code of ``companion.flight.PHASE_CODES``;
+NAMED_VALUE_FLOAT "phase" with ``companion.flight.Phase.code``;
 operator lines are STATUSTEXT. All of these come from our own system/component.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
+from companion.px4 import mavlink2
+
 CONTROL_ARRAY_NAME = "MSMC"
 CONTROL_ARRAY_ID = 1
-DEBUG_ARRAY_SIZE = 58
+_DEBUG_ARRAY = mavlink2.MAVLink_debug_float_array_message
+DEBUG_ARRAY_SIZE = _DEBUG_ARRAY.array_lengths[_DEBUG_ARRAY.fieldnames.index("data")]   # floats per record
 
 # (name, width): desired/actual position [m, NED] and velocity [m/s, NED], MRPs (body to NED),
 # sliding variables s1..s4, m_hat [kg], Xi_hat [kg m^2], T_d [N], omega_c [rad/s, FRD, as sent],
@@ -92,10 +96,18 @@ def new_log_path(log_dir: str | Path) -> Path:
 
 
 class ControlRecord:
-    """A reusable float array in ``CONTROL_LAYOUT`` order (no allocation per step)."""
+    """One control step's signals in ``CONTROL_LAYOUT`` order, in a reusable array the size of
+    DEBUG_FLOAT_ARRAY's ``data`` (no allocation per step); unset fields are NaN."""
 
     def __init__(self):
-        self.data = np.zeros(DEBUG_ARRAY_SIZE)
+        self.data = np.full(DEBUG_ARRAY_SIZE, math.nan)
+
+    def clear(self) -> None:
+        self.data[:] = math.nan
 
     def set(self, name: str, value) -> None:
         self.data[CONTROL_INDEX[name]] = value
+
+    def get(self, name: str) -> np.ndarray:
+        """The field ``name`` (a view; length 1 for scalars)."""
+        return self.data[CONTROL_INDEX[name]]

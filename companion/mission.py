@@ -29,8 +29,6 @@ from companion import config
 from companion.config import ConfigError, param
 from companion.trajectory import Hold, Line, PeriodicCurve, Segment, Trajectory
 
-PHASES = ("takeoff", "mission", "landing", "landed")
-
 
 @dataclass(frozen=True)
 class HoldSpec:

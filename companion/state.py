@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.mrp import mrp_to_quat, quat_to_mrp
+from companion.mrp import mrp_to_quat
 
 
 @dataclass
@@ -19,18 +19,9 @@ class VehicleState:
     sigma: np.ndarray
     omega: np.ndarray
 
-    @classmethod
-    def from_quaternion(cls, position, velocity, q_wxyz, omega) -> "VehicleState":
-        return cls(np.asarray(position, dtype=np.float64), np.asarray(velocity, dtype=np.float64),
-                   quat_to_mrp(np.asarray(q_wxyz, dtype=np.float64)), np.asarray(omega, dtype=np.float64))
-
     @property
     def quaternion(self) -> np.ndarray:
         return mrp_to_quat(self.sigma)
-
-    def is_finite(self) -> bool:
-        return bool(np.isfinite(self.position).all() and np.isfinite(self.velocity).all()
-                    and np.isfinite(self.sigma).all() and np.isfinite(self.omega).all())
 
 
 @dataclass

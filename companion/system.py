@@ -1,8 +1,8 @@
 """The autopilot as seen over MAVLink: heartbeat and mode, commands, telemetry, time.
 
 Pure bookkeeping fed with decoded messages and a clock; the only output is through
-``MavLink`` send functions. PX4 modes are decoded from ``custom_mode`` (facts §4):
-pymavlink's ``flightmode`` misreads PX4's OFFBOARD with base_mode 129.
+``MavLink`` send functions. PX4 modes are decoded from ``custom_mode`` (facts §4,
+``companion.px4``): pymavlink's ``flightmode`` misreads PX4's OFFBOARD with base_mode 129.
 """
 
 from __future__ import annotations
@@ -13,58 +13,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.mrp import quat_to_dcm, quat_to_mrp
+from companion.px4 import Mode, mavlink2, mode_name
 from companion.state import VehicleState
 
-MAV_AUTOPILOT_PX4 = 12
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_CMD_REQUEST_MESSAGE = 512
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_UNSUPPORTED = 3
-MAV_RESULT_IN_PROGRESS = 5
-MAV_FRAME_BODY_FRD = 12
-MAV_FRAME_BODY_NED = 8
-MAV_FRAME_BODY_OFFSET_NED = 9
-LANDED_STATE_ON_GROUND = 1
-FORCE_DISARM_MAGIC = 21196
-
-MSG_ODOMETRY = 331
-MSG_ATTITUDE_QUATERNION = 31
-MSG_LOCAL_POSITION_NED = 32
-MSG_EXTENDED_SYS_STATE = 245
-# Streams PX4 sends at 10-100 Hz on an onboard link that the control loop does not use
-# (ATTITUDE, HIGHRES_IMU, GLOBAL_POSITION_INT, ATTITUDE_TARGET, SERVO_OUTPUT_RAW, ALTITUDE,
-# VFR_HUD, POSITION_TARGET_LOCAL_NED).
-FAST_UNUSED_STREAMS = (30, 105, 33, 83, 36, 141, 74, 85)
-
-PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-                  7: "STABILIZED", 8: "RATTITUDE", 10: "TERMINATION", 11: "ALTITUDE_CRUISE"}
-PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-                      8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
-PX4_MODES = {"OFFBOARD": (6, 0), "HOLD": (4, 3), "LAND": (4, 6), "POSCTL": (3, 0)}
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """custom_mode of a PX4 main/sub mode: (sub << 24) | (main << 16)."""
-    return (sub << 24) | (main << 16)
-
-
-def decode_px4_mode(base_mode: int, custom_mode: int) -> tuple[int, int, str]:
-    """(main, sub, name) of a PX4 heartbeat; name "UNKNOWN" without the custom-mode flag."""
-    if not base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-        return 0, 0, "UNKNOWN"
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    name = PX4_MAIN_MODES.get(main, f"MODE{main}")
-    if main == 4:
-        name = "AUTO." + PX4_AUTO_SUB_MODES.get(sub, str(sub))
-        if sub == 3:
-            name = "HOLD"
-    return main, sub, name
+LANDED_STATE_ON_GROUND = mavlink2.MAV_LANDED_STATE_ON_GROUND
+# Streams PX4 sends at 10-100 Hz on an onboard link that the control loop does not use.
+FAST_UNUSED_STREAMS = (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU,
+                       mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET,
+                       mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, mavlink2.MAVLINK_MSG_ID_ALTITUDE,
+                       mavlink2.MAVLINK_MSG_ID_VFR_HUD, mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED)
+BODY_FRAMES = (mavlink2.MAV_FRAME_BODY_FRD, mavlink2.MAV_FRAME_BODY_NED)
 
 
 @dataclass
@@ -92,25 +50,25 @@ class AutopilotStatus:
         self.system, self.component = msg.get_srcSystem(), msg.get_srcComponent()
         self.autopilot, self.vehicle_type = msg.autopilot, msg.type
         self.base_mode, self.custom_mode, self.system_status = msg.base_mode, msg.custom_mode, msg.system_status
-        self.main_mode, self.sub_mode, self.mode = decode_px4_mode(msg.base_mode, msg.custom_mode)
-        self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        self.main_mode, self.sub_mode, self.mode = mode_name(msg.base_mode, msg.custom_mode)
+        self.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
         self.last_heartbeat = now
         self.heartbeats += 1
         return (self.mode, self.armed) != before
 
     @property
     def in_offboard(self) -> bool:
-        return self.main_mode == 6
+        return self.is_mode(Mode.OFFBOARD)
 
-    def is_mode(self, name: str) -> bool:
-        main, sub = PX4_MODES[name]
-        return self.main_mode == main and (main != 4 or self.sub_mode == sub)
+    def is_mode(self, mode: Mode) -> bool:
+        return mode.matches(self.main_mode, self.sub_mode)
 
 
 def is_autopilot_heartbeat(msg) -> bool:
     """A heartbeat from an autopilot's component 1 (not a GCS, not an onboard computer)."""
-    return (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1
-            and msg.autopilot != 8 and msg.type not in (6, 18))
+    return (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == mavlink2.MAV_COMP_ID_AUTOPILOT1
+            and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
+            and msg.type not in (mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER))
 
 
 # -- commands ----------------------------------------------------------------------------------
@@ -167,7 +125,7 @@ class CommandSender:
         pending = self.pending.get(msg.command)
         if pending is None:
             return None
-        if msg.result == MAV_RESULT_IN_PROGRESS:
+        if msg.result == mavlink2.MAV_RESULT_IN_PROGRESS:
             pending.sent_at = math.inf
             return None
         result = CommandResult(pending.name, msg.command, msg.result)
@@ -186,19 +144,24 @@ class CommandSender:
             self.link.send_command_long(command, pending.params, min(pending.attempts - 1, 255))
 
     # PX4 commands by name.
-    def set_mode(self, name: str, now: float) -> None:
-        main, sub = PX4_MODES[name]
-        self.send(name.lower(), MAV_CMD_DO_SET_MODE, (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub), now)
+    def set_mode(self, mode: Mode, now: float) -> None:
+        self.send(mode.name.lower(), mavlink2.MAV_CMD_DO_SET_MODE, set_mode_params(mode), now)
 
     def arm(self, now: float) -> None:
-        self.send("arm", MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), now)
+        self.send("arm", mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), now)
 
-    def disarm(self, now: float, force: bool = False) -> None:
-        self.send("disarm", MAV_CMD_COMPONENT_ARM_DISARM, (0.0, FORCE_DISARM_MAGIC if force else 0.0), now)
+    def disarm(self, now: float) -> None:
+        self.send("disarm", mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), now)
 
     def set_message_interval(self, message_id: int, rate_hz: float, now: float) -> None:
         interval = 1e6 / rate_hz if rate_hz > 0 else -1.0
-        self.send(f"interval {message_id}", MAV_CMD_SET_MESSAGE_INTERVAL, (message_id, interval), now, queue=True)
+        self.send(f"interval {message_id}", mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, (message_id, interval), now,
+                  queue=True)
+
+
+def set_mode_params(mode: Mode) -> tuple[float, float, float]:
+    """DO_SET_MODE params 1-3 for a PX4 mode: custom-mode flag, main mode, sub mode."""
+    return float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(mode.main), float(mode.sub)
 
 
 # -- telemetry ---------------------------------------------------------------------------------
@@ -267,7 +230,7 @@ class Telemetry:
             if self.source != "odometry":
                 return False
             vel = (msg.vx, msg.vy, msg.vz)
-            if msg.child_frame_id in (MAV_FRAME_BODY_FRD, MAV_FRAME_BODY_NED):
+            if msg.child_frame_id in BODY_FRAMES:
                 if all(math.isfinite(v) for v in msg.q) and any(msg.q):
                     vel = tuple(quat_to_dcm(np.array(msg.q, dtype=np.float64)) @ np.array(vel))
             return self._accept(msg.time_usec * 1e-6, (msg.x, msg.y, msg.z), vel, msg.q,
@@ -304,6 +267,22 @@ class TimeSync:
     samples: list = field(default_factory=list)
     offset_ns: int | None = None
     rtt_ns: int | None = None
+    pending: set = field(default_factory=set)
+
+    def request(self, now_ns: int) -> int:
+        """ts1 [ns] of a new request, remembered so that only replies to our own requests count."""
+        self.pending.add(now_ns)
+        if len(self.pending) > 2 * self.window:
+            self.pending = set(sorted(self.pending)[-self.window:])
+        return now_ns
+
+    def on_message(self, tc1: int, ts1: int, now_ns: int) -> bool:
+        """A TIMESYNC with tc1 > 0: True if it answered one of our requests (and was used)."""
+        if ts1 not in self.pending:
+            return False
+        self.pending.discard(ts1)
+        self.on_reply(tc1, ts1, now_ns)
+        return True
 
     def on_reply(self, tc1: int, ts1: int, now_ns: int) -> None:
         rtt = now_ns - ts1
@@ -312,7 +291,3 @@ class TimeSync:
         self.samples.append((rtt, tc1 - (ts1 + now_ns) // 2))
         del self.samples[:-self.window]
         self.rtt_ns, self.offset_ns = min(self.samples)
-
-    def autopilot_time(self, now_ns: int) -> float | None:
-        """The autopilot's time since boot [s] now, if an offset is known."""
-        return None if self.offset_ns is None else (now_ns + self.offset_ns) * 1e-9

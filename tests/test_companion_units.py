@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from companion.config import ConfigError
-from companion.flight import PHASES, FlightSequence, mission_trajectory
+from companion.flight import PHASES, ActionKind, FlightSequence, SetpointKind, mission_trajectory
 from companion.mission import load_mission
 from companion.settings import CompanionConfig, load_settings
 from companion.state import VehicleState
-from companion.system import (AutopilotStatus, CommandSender, Telemetry, TimeSync, decode_px4_mode,
-                              px4_custom_mode)
+from companion.px4 import Mode, custom_mode as px4_custom_mode, mode_name as decode_px4_mode
+from companion.system import AutopilotStatus, CommandSender, Telemetry, TimeSync
 from companion.thrust_model import ThrustModel
 from companion.link import mavlink
 
@@ -64,7 +64,7 @@ def test_status_from_offboard_armed_heartbeat():
     st.on_heartbeat(_heartbeat(129, 393216), 0.0)
     assert st.in_offboard and st.armed and st.mode == "OFFBOARD"
     st.on_heartbeat(_heartbeat(209, 196608), 1.0)
-    assert not st.in_offboard and st.armed and st.is_mode("POSCTL")
+    assert not st.in_offboard and st.armed and st.is_mode(Mode.POSCTL)
 
 
 # -- telemetry validation ------------------------------------------------------------------------
@@ -124,7 +124,7 @@ def test_command_sender_retries_then_gives_up():
 def test_command_sender_matches_ack():
     link = _RecordingLink()
     cs = CommandSender(link)
-    cs.set_mode("OFFBOARD", 0.0)
+    cs.set_mode(Mode.OFFBOARD, 0.0)
     assert link.sent[0][0] == 176 and link.sent[0][1][:3] == (1.0, 6.0, 0.0)
     ack = mavlink.MAVLink_command_ack_message(176, 0, 0, 0, 1, 191)
     assert cs.on_ack(ack).result == 0 and not cs.pending
@@ -171,13 +171,13 @@ class Sim:
         self.t += dt
         self.now += dt
         self.status.last_heartbeat = self.now
-        if self.seq.setpoint_kind == "control" and self.follow:
+        if self.seq.setpoint_kind is SetpointKind.CONTROL and self.follow:
             ref = self.seq.reference(self.t)
             self.pos, self.vel = ref.position.copy(), ref.velocity.copy()
         acts = self.seq.on_state(self.t, self.state(), self.now) + self.seq.tick(self.now)
         self.actions += acts
         for a in acts:
-            if a.kind == "command":
+            if a.kind is ActionKind.COMMAND:
                 self.apply(a.value)
         return acts
 
@@ -196,7 +196,7 @@ class Sim:
         self.actions += self.seq.on_heartbeat(self.now)
 
     def events(self):
-        return [a.value for a in self.actions if a.kind == "event"]
+        return [a.value for a in self.actions if a.kind is ActionKind.EVENT]
 
     def run_until_done(self, limit=200.0):
         self.step()
@@ -231,7 +231,7 @@ def test_streams_before_requesting_offboard():
     sim.step()
     sim.seq.start(sim.now)
     t_start = sim.t
-    while not any(a.kind == "command" and a.value == "offboard" for a in sim.actions):
+    while not any(a.kind is ActionKind.COMMAND and a.value == "offboard" for a in sim.actions):
         assert sim.seq.streaming
         sim.step()
     assert sim.t - t_start >= sim.cfg.flight.stream_before - 1e-9
@@ -258,7 +258,7 @@ def test_override_yields_and_exits_1():
     sim.status.main_mode, sim.status.mode = 3, "POSCTL"
     acts = sim.seq.on_heartbeat(sim.now)
     assert sim.seq.exit_code == 1 and not sim.seq.streaming
-    assert not any(a.kind == "command" for a in acts)
+    assert not any(a.kind is ActionKind.COMMAND for a in acts)
 
 
 def test_stale_telemetry_commands_hold_high_and_land_low():
@@ -270,7 +270,7 @@ def test_stale_telemetry_commands_hold_high_and_land_low():
             sim.step()
         acts = sim.seq.tick(sim.now + sim.cfg.telemetry.stale_timeout + 0.01)
         assert not sim.seq.streaming and sim.seq.phase == "aborting"
-        assert [a.value for a in acts if a.kind == "command"] == [expected]
+        assert [a.value for a in acts if a.kind is ActionKind.COMMAND] == [expected]
         sim.apply(expected)
         assert sim.seq.exit_code == 1
 
@@ -299,11 +299,11 @@ def test_first_interrupt_lands_second_commands_px4_land():
         sim.step()
     height = sim.seq.height()
     acts = sim.seq.interrupt(sim.now)
-    assert sim.seq.phase == "landing" and sim.seq.streaming and not any(a.kind == "command" for a in acts)
+    assert sim.seq.phase == "landing" and sim.seq.streaming and not any(a.kind is ActionKind.COMMAND for a in acts)
     sim.step()
     assert sim.seq.reference(sim.t).position[2] == pytest.approx(-height, abs=0.01)
     acts = sim.seq.interrupt(sim.now)
-    assert [a.value for a in acts if a.kind == "command"] == ["land"]
+    assert [a.value for a in acts if a.kind is ActionKind.COMMAND] == ["land"]
     assert sim.seq.exit_code == 1 and not sim.seq.streaming
 
 
@@ -345,7 +345,7 @@ def test_tilt_beyond_limit_hands_over_to_px4_land():
         sim.step()
     tilted = VehicleState(sim.pos, sim.vel, np.array([math.tan(math.radians(70) / 4), 0.0, 0.0]), np.zeros(3))
     acts = sim.seq.on_state(sim.t + 0.01, tilted, sim.now)
-    assert [a.value for a in acts if a.kind == "command"] == ["land"] and not sim.seq.streaming
+    assert [a.value for a in acts if a.kind is ActionKind.COMMAND] == ["land"] and not sim.seq.streaming
 
 
 def test_phase_names_are_unique():

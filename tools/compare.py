@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 from companion.cascade import CascadeConfig, RateLoop, torque_scale_of  # noqa: E402
-from companion.controllers import CONTROLLERS, make_controller  # noqa: E402
+from companion.controllers import CONTROLLERS, make_controller, model_mass  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.mrp import mrp_to_dcm  # noqa: E402
 from companion.msmc import ControlOutput  # noqa: E402
@@ -115,11 +115,6 @@ class LinkModel:
         self._active: ControlOutput | None = None
         self._predictor = StatePredictor(self.controller_gravity)
 
-    def controller_mass(self) -> float:
-        """The mass [kg] the controller currently believes in (its estimate, or its model)."""
-        m_hat = getattr(self.controller, "m_hat", None)
-        return float(m_hat) if m_hat is not None else float(self.controller.config.mass)
-
     def _idle_output(self, t, state, ref) -> ControlOutput:
         """Zero thrust and rates until the first command arrives (signals shaped as the controller's)."""
         probe = copy.deepcopy(self.controller).step(t, state, ref)
@@ -136,7 +131,7 @@ class LinkModel:
             arrival, sampled, sample = self._states.popleft()
             effective = arrival + self.latency
             if self.compensate:
-                sample = self._predictor.predict(sample, sampled, effective, self.controller_mass())
+                sample = self._predictor.predict(sample, sampled, effective, model_mass(self.controller))
                 out = self.controller.step(effective, sample, self.reference(effective), actuator_saturated)
                 self._predictor.record(effective, out.omega_c, out.thrust)
             else:

@@ -1,0 +1,136 @@
+"""The control step: one setpoint per fresh state, and that step's record in the flight log.
+
+With a controller phase, the state is carried over the link latency (``StatePredictor``),
+the controller runs at the time its command will act, the body rates are clipped to
+``limits.rate_max_deg_s`` and the thrust goes through the thrust model and ``limits``.
+Otherwise the setpoint is idle (zero rates and thrust) or the touch-down thrust cut.
+Every setpoint sent is one SET_ATTITUDE_TARGET and one DEBUG_FLOAT_ARRAY record.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from companion.controllers import Controller, model_mass
+from companion.flight import ErrorStats, FlightSequence, SetpointKind
+from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, ControlRecord
+from companion.predictor import StatePredictor
+from companion.settings import CompanionConfig
+from companion.state import VehicleState
+from companion.system import TimeSync
+
+LATENCY_SAMPLES = 1 << 16
+MAX_AUTO_HORIZON_S = 0.2   # a longer TIMESYNC round trip is not trusted as latency
+
+
+class ControlStep:
+    """Controller, limits and thrust model between a state sample and the setpoint on the wire."""
+
+    def __init__(self, controller: Controller, cfg: CompanionConfig, rate: float, timesync: TimeSync):
+        self.controller = controller
+        self.cfg = cfg
+        self.timesync = timesync
+        self.link = None
+        self.predictor = StatePredictor()
+        self.rate_max = np.radians(np.array(cfg.limits.rate_max_deg_s))
+        self.step_period = 1.0 / rate
+        self.t_last_step = -math.inf
+        self.steps = 0
+        self.latencies = np.zeros(LATENCY_SAMPLES)
+        self.last_thrust = 0.0
+        self.last_error = math.nan
+        self.saturated = False
+        self.record = ControlRecord()
+        self.omega_c = np.zeros(3)
+        self.stats = ErrorStats()
+
+    def warm_up(self, flight: FlightSequence) -> None:
+        """Compile and exercise the control path once so that the first real step does not wait for numba."""
+        from companion import mrp
+        mrp.warm_up()
+        ref = flight.trajectory.sample(0.0)
+        probe = VehicleState(ref.position.copy(), np.zeros(3), np.zeros(3), np.zeros(3))
+        self.controller.step(0.0, probe, ref)
+        self.controller.step(0.01, probe, ref)
+        self.controller.reset()
+        self.cfg.thrust_model.to_normalised(10.0)
+        self.predictor.record(0.0, np.zeros(3), 10.0)
+        self.predictor.predict(probe, 0.0, 0.02, 1.0)
+        self.predictor.clear()
+
+    def due(self, t: float) -> bool:
+        """True if a state at autopilot time t [s] gets a step (at most ``rate``, on autopilot time)."""
+        return t - self.t_last_step >= 0.75 * self.step_period
+
+    def model_mass(self) -> float:
+        return model_mass(self.controller)
+
+    def latency_horizon(self) -> float:
+        """Seconds from a state sample to the moment its command acts on the vehicle."""
+        link = self.cfg.link
+        if link.latency_compensation == "fixed":
+            return link.latency_s
+        if link.latency_compensation == "auto" and self.timesync.rtt_ns is not None:
+            return min(self.timesync.rtt_ns * 1e-9, MAX_AUTO_HORIZON_S)
+        return 0.0
+
+    def run(self, t: float, state: VehicleState, flight: FlightSequence, arrival: float) -> SetpointKind:
+        """Send the setpoint for the state at autopilot time t [s] (received at ``arrival``, perf_counter s)."""
+        self.t_last_step = t
+        kind = flight.setpoint_kind
+        rec = self.record
+        rec.clear()
+        omega_c = self.omega_c
+        if kind is SetpointKind.CONTROL:
+            thrust = self._control(t, state, flight)
+        else:
+            omega_c[:] = 0.0
+            thrust = self.last_thrust * flight.cut_fraction(t) if kind is SetpointKind.CUT else 0.0
+        self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]), float(omega_c[2]), thrust)
+        latency = time.perf_counter() - arrival
+        self.latencies[self.steps % LATENCY_SAMPLES] = latency
+        self.steps += 1
+        rec.set("pos", state.position)
+        rec.set("vel", state.velocity)
+        rec.set("sigma", state.sigma)
+        rec.set("omega", state.omega)
+        rec.set("omega_c", omega_c)
+        rec.set("thrust", thrust)
+        rec.set("phase", flight.phase.code)
+        rec.set("t_mission", flight.mission_time(t) if flight.t0 is not None else math.nan)
+        rec.set("latency_ms", latency * 1e3)
+        self.link.log_debug_float_array(int(t * 1e6), CONTROL_ARRAY_NAME, CONTROL_ARRAY_ID, rec.data)
+        return kind
+
+    def _control(self, t: float, state: VehicleState, flight: FlightSequence) -> float:
+        """The controller's setpoint into ``omega_c``; returns the normalised thrust."""
+        ref = flight.reference(t)
+        horizon = self.latency_horizon()
+        t_effect = t + horizon
+        predicted = self.predictor.predict(state, t, t_effect, self.model_mass())
+        out = self.controller.step(t_effect, predicted, flight.reference(t_effect) if horizon > 0 else ref,
+                                   self.saturated)
+        omega_c = self.omega_c
+        np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
+        raw = self.cfg.thrust_model.to_normalised(out.thrust)
+        lim = self.cfg.limits
+        thrust = min(max(raw, lim.thrust_min), lim.thrust_max)
+        self.predictor.record(t_effect, omega_c, self.cfg.thrust_model.to_newton(thrust))
+        self.saturated = raw >= lim.thrust_max or bool(np.any(np.abs(out.omega_c) > self.rate_max))
+        self.last_thrust = thrust
+        sig = out.signals
+        err = state.position - ref.position
+        self.last_error = float(np.sqrt(err @ err))
+        self.stats.add(flight.phase, self.last_error)
+        rec = self.record
+        rec.set("pos_d", ref.position)
+        rec.set("vel_d", ref.velocity)
+        for name in ("sigma_d", "s1", "s2", "s3", "s4", "m_hat", "xi_hat", "omega_d"):
+            rec.set(name, sig.get(name, math.nan))
+        rec.set("T_d", out.thrust)
+        rec.set("yaw_d", ref.yaw)
+        rec.set("saturated", float(self.saturated))
+        return thrust

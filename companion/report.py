@@ -1,0 +1,42 @@
+"""The operator's once-a-second status line and the summary at the end of a flight."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from companion.control_step import LATENCY_SAMPLES, ControlStep
+from companion.flight import FlightSequence, Phase
+from companion.system import Telemetry, TimeSync
+
+
+def status_line(flight: FlightSequence, step: ControlStep) -> str | None:
+    """Phase, mission time, position error, thrust and m_hat; None before streaming."""
+    if flight.phase in (Phase.WAITING, Phase.READY):
+        return None
+    t = flight.mission_time(flight.t_last) if flight.t0 is not None else 0.0
+    return (f"status: {flight.phase:<10} t={t:6.2f} s  error={step.last_error:6.3f} m  "
+            f"thrust={step.last_thrust:5.3f}  m_hat={step.model_mass():5.3f} kg")
+
+
+def summary_lines(flight: FlightSequence, step: ControlStep, telemetry: Telemetry, bad_packets: int,
+                  timesync: TimeSync, cpu_s: float, wall_s: float, log_path: Path) -> list[str]:
+    """Error per phase, setpoints and latency, telemetry rejects, time sync, CPU, result and log."""
+    lines = ["summary:", f"  {'phase':<10} {'steps':>6} {'rms [m]':>9} {'max [m]':>9}"]
+    for phase, n, rms, mx in step.stats.table():
+        lines.append(f"  {phase:<10} {n:>6d} {rms:9.4f} {mx:9.4f}")
+    n = min(step.steps, LATENCY_SAMPLES)
+    if n:
+        lat = step.latencies[:n] * 1e3
+        lines.append(f"  setpoints sent: {step.steps}; telemetry-to-setpoint latency median "
+                     f"{np.median(lat):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms")
+    lines.append(f"  telemetry accepted {telemetry.accepted}, rejected {telemetry.rejected_total} "
+                 f"{telemetry.rejected or ''}; undecodable packets {bad_packets}")
+    if timesync.rtt_ns is not None:
+        lines.append(f"  timesync: offset {timesync.offset_ns * 1e-9:.6f} s, "
+                     f"round trip {timesync.rtt_ns * 1e-6:.3f} ms")
+    lines.append(f"  cpu {cpu_s:.2f} s in {wall_s:.2f} s of flight ({100 * cpu_s / max(wall_s, 1e-9):.1f} % of one core)")
+    lines.append(f"  m_hat final {step.model_mass():.4f} kg; result: {flight.reason or 'completed'}")
+    lines.append(f"  log: {log_path}")
+    return lines
