@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import types
 import typing
 from pathlib import Path
 from typing import Any
@@ -23,9 +24,13 @@ class ConfigError(ValueError):
 
 
 def param(default: Any, lo: float | None = None, hi: float | None = None, *,
-          length: int | None = None, choices: tuple | None = None, doc: str = ""):
-    """A dataclass field with its allowed range [lo, hi], vector length or choices."""
-    meta = {"lo": lo, "hi": hi, "length": length, "choices": choices, "doc": doc}
+          length: int | None = None, choices: tuple | None = None, doc: str = "", required: bool = False):
+    """A dataclass field with its allowed range [lo, hi], vector length or choices.
+
+    ``required``: a file must give the key (the default serves code and tests only); used for
+    the vehicle-specific values, which no default can fit.
+    """
+    meta = {"lo": lo, "hi": hi, "length": length, "choices": choices, "doc": doc, "required": required}
     if isinstance(default, (list, tuple)):
         value = tuple(default)
         return dataclasses.field(default_factory=lambda: value, metadata=meta)
@@ -60,6 +65,9 @@ def _check_number(value: Any, where: str, meta: dict, want_int: bool) -> float:
 
 def _convert(value: Any, hint: Any, where: str, meta: dict) -> Any:
     origin = typing.get_origin(hint)
+    if origin in (types.UnionType, typing.Union):          # ``X | None``: a given value must be an X
+        (hint,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _convert(value, hint, where, meta)
     if hint is float or hint is int:
         return _check_number(value, where, meta, hint is int)
     if hint is bool:
@@ -68,7 +76,8 @@ def _convert(value: Any, hint: Any, where: str, meta: dict) -> Any:
         return value
     if hint is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string {_describe_range(meta)}, got {value!r}")
+            raise ConfigError(f"{where}: expected a string{' ' + _describe_range(meta) if meta.get('choices') else ''}, "
+                              f"got {value!r}")
         choices = meta.get("choices")
         if choices and value not in choices:
             raise ConfigError(f"{where}: must be {_describe_range(meta)}, got {value!r}")
@@ -77,6 +86,11 @@ def _convert(value: Any, hint: Any, where: str, meta: dict) -> Any:
         args = typing.get_args(hint)
         item = args[0]
         length = meta.get("length")
+        if typing.get_origin(item) is tuple:                 # a list of vectors, each ``length`` long
+            if not isinstance(value, (list, tuple)) or not value:
+                raise ConfigError(f"{where}: expected a non-empty list of lists of {length or 'some'} numbers "
+                                  f"{_describe_range(meta)}, got {value!r}")
+            return tuple(_convert(v, item, f"{where}[{i}]", meta) for i, v in enumerate(value))
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list of {length or 'some'} numbers, got {value!r}")
         if length is not None and len(value) != length:
@@ -87,6 +101,11 @@ def _convert(value: Any, hint: Any, where: str, meta: dict) -> Any:
             raise ConfigError(f"{where}: expected a table, got {value!r}")
         return from_table(hint, value, where)
     raise TypeError(f"unsupported config type {hint!r} at {where}")
+
+
+def required_keys(cls: type) -> list[str]:
+    """The fields of dataclass ``cls`` that a file must give."""
+    return [f.name for f in dataclasses.fields(cls) if f.metadata.get("required")]
 
 
 def from_table(cls: type, table: dict, where: str):
@@ -103,11 +122,37 @@ def from_table(cls: type, table: dict, where: str):
             kwargs[name] = _convert(table[name], hints[name], key_where, dict(f.metadata))
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError(f"{key_where}: required key is missing")
+        elif f.metadata.get("required"):
+            doc = f.metadata.get("doc")
+            raise ConfigError(f"{key_where}: required key is missing ({doc + '; ' if doc else ''}"
+                              f"it depends on the vehicle, so the file must give it)")
+        elif dataclasses.is_dataclass(hints[name]) and required_keys(hints[name]):
+            raise ConfigError(f"{key_where}: required table is missing; give [{name}] with "
+                              f"{', '.join(required_keys(hints[name]))} for the vehicle")
     obj = cls(**kwargs)
     check = getattr(obj, "validate", None)
     if check is not None:
         check(where)
     return obj
+
+
+def replace(obj, where: str, **changes):
+    """``dataclasses.replace`` that checks each changed value against its field's range (and ``validate``)."""
+    if not changes:
+        return obj
+    hints = typing.get_type_hints(type(obj))
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    converted = {}
+    for name, value in changes.items():
+        if isinstance(value, tuple):
+            value = list(value)
+        key_where = f"{where} {name}" if where.endswith(":") else f"{where}.{name}"
+        converted[name] = _convert(value, hints[name], key_where, dict(fields[name].metadata))
+    out = dataclasses.replace(obj, **converted)
+    check = getattr(out, "validate", None)
+    if check is not None:
+        check(where)
+    return out
 
 
 def read_toml(path: str | Path) -> dict:
@@ -138,9 +183,22 @@ def load(cls: type, path: str | Path, section: str | None = None):
     return from_table(cls, table, where)
 
 
+def available(folder: str) -> list[str]:
+    """Names of the shipped files in ``config/<folder>/`` (without ``.toml``)."""
+    return sorted(p.stem for p in (CONFIG_DIR / folder).glob("*.toml"))
+
+
 def resolve(name_or_path: str | Path, folder: str) -> Path:
-    """A config file given by path, or by bare name inside ``config/<folder>/``."""
+    """A config file given by path, or by bare name inside ``config/<folder>/``.
+
+    A bare name that is not shipped raises a ConfigError listing the names that are.
+    """
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists() or len(path.parts) > 1:
         return path
-    return CONFIG_DIR / folder / f"{name_or_path}.toml"
+    shipped = CONFIG_DIR / folder / f"{name_or_path}.toml"
+    if not shipped.is_file():
+        kind = folder.rstrip("s")
+        raise ConfigError(f"no {kind} named {str(name_or_path)!r}: the shipped {folder} are "
+                          f"{', '.join(available(folder)) or 'none'}; or give the path of a TOML file")
+    return shipped

@@ -43,7 +43,7 @@ class TakeoffSpec:
     type: str = "takeoff"
     height: float = param(5.0, 0.1, 1000.0)
     duration: float = param(5.0, 0.5, 1000.0)
-    yaw: float | None = None
+    yaw: float | None = param(None, -10.0, 10.0, doc="heading at the top, rad (default: keep)")
     order: int = param(5, choices=(5, 7))
 
 
@@ -64,7 +64,8 @@ class GotoSpec:
 @dataclass(frozen=True)
 class WaypointsSpec:
     type: str = "waypoints"
-    points: tuple[tuple[float, ...], ...] = ()
+    points: tuple[tuple[float, ...], ...] = param((), -1e4, 1e4, length=3, required=True,
+                                                  doc="[north, east, down] points, m")
     speed: float = param(1.0, 0.05, 20.0)
     order: int = param(7, choices=(5, 7))
 
@@ -95,6 +96,18 @@ class LandSpec:
     duration: float = param(5.0, 0.5, 1000.0)
     settle: float = param(2.0, 0.0, 100.0)
     order: int = param(5, choices=(5, 7))
+
+
+@dataclass(frozen=True)
+class MissionHeader:
+    """The keys of a mission file besides its segments."""
+
+    name: str = ""
+    description: str = ""
+    start: tuple[float, ...] = param((0.0, 0.0, 0.0), -1e4, 1e4, length=3, doc="NED m")
+    origin: tuple[float, ...] | None = param(None, -1e4, 1e4, length=3, doc="NED m (default: start)")
+    start_yaw: float = param(0.0, -10.0, 10.0, doc="rad")
+    ground_height: float = param(0.0, -1e4, 1e4, doc="NED z of the ground, m")
 
 
 SPECS = {cls().type: cls for cls in (HoldSpec, TakeoffSpec, HoverSpec, GotoSpec, WaypointsSpec,
@@ -183,51 +196,26 @@ def load_mission(name_or_path: str | Path) -> Mission:
     path = config.resolve(name_or_path, "missions")
     table = config.read_toml(path)
     where = f"{path}:"
-    known = {"name", "description", "start", "origin", "start_yaw", "ground_height", "segments"}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(f"{path}: unknown key '{unknown[0]}' (known: {', '.join(sorted(known))})")
 
-    def vector(key, default):
-        value = table.get(key, default)
-        if (not isinstance(value, list) or len(value) != 3
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
-            raise ConfigError(f"{where} {key}: expected a list of 3 finite numbers (NED m), got {value!r}")
-        return np.array(value, dtype=float)
-
-    start = vector("start", [0.0, 0.0, 0.0])
-    origin = vector("origin", list(start))
-    ground = table.get("ground_height", 0.0)
-    yaw0 = table.get("start_yaw", 0.0)
-    for key, value in (("ground_height", ground), ("start_yaw", yaw0)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{where} {key}: expected a finite number, got {value!r}")
+    header = config.from_table(MissionHeader, {k: v for k, v in table.items() if k != "segments"}, where)
+    start = np.array(header.start, dtype=float)
+    origin = np.array(header.origin if header.origin is not None else header.start, dtype=float)
+    ground, yaw0 = header.ground_height, header.start_yaw
     raw = table.get("segments")
     if not isinstance(raw, list) or not raw:
         raise ConfigError(f"{where} segments: expected at least one [[segments]] table")
     specs = []
     for i, seg in enumerate(raw):
         seg_where = f"{where} segments[{i}]"
-        if not isinstance(seg, dict) or seg.get("type") not in SPECS:
+        if not isinstance(seg, dict) or not isinstance(seg.get("type"), str) or seg["type"] not in SPECS:
             got = seg.get("type") if isinstance(seg, dict) else seg
             raise ConfigError(f"{seg_where}.type: must be one of {', '.join(SPECS)}, got {got!r}")
-        if seg["type"] == "waypoints":
-            pts = seg.get("points")
-            if (not isinstance(pts, list) or not pts or not all(
-                    isinstance(p, list) and len(p) == 3 and all(isinstance(v, (int, float)) for v in p) for p in pts)):
-                raise ConfigError(f"{seg_where}.points: expected a list of [north, east, down] points, got {pts!r}")
-            seg = dict(seg, points=tuple(tuple(float(v) for v in p) for p in pts))
-            spec = config.from_table(WaypointsSpec, {k: v for k, v in seg.items() if k != "points"}, seg_where)
-            spec = WaypointsSpec(points=seg["points"], speed=spec.speed, order=spec.order)
-        elif seg["type"] == "takeoff" and "yaw" in seg:
-            yaw = seg["yaw"]
-            if isinstance(yaw, bool) or not isinstance(yaw, (int, float)):
-                raise ConfigError(f"{seg_where}.yaw: expected a number [rad], got {yaw!r}")
-            spec = config.from_table(TakeoffSpec, {k: v for k, v in seg.items() if k != "yaw"}, seg_where)
-            spec = TakeoffSpec(height=spec.height, duration=spec.duration, yaw=float(yaw), order=spec.order)
-        else:
-            spec = config.from_table(SPECS[seg["type"]], seg, seg_where)
-        specs.append(spec)
-    name = str(table.get("name", Path(path).stem))
+        specs.append(config.from_table(SPECS[seg["type"]], seg, seg_where))
+    name = header.name or Path(path).stem
     trajectory = Trajectory(_build(specs, origin, float(yaw0), float(ground)))
+    times = np.linspace(0.0, trajectory.duration, 401)
+    pos, yaw = trajectory.sample_many(times)
+    bad = ~(np.isfinite(pos).all(axis=(1, 2)) & np.isfinite(yaw).all(axis=1))
+    if bad.any():
+        raise ConfigError(f"{path}: the segments give a non-finite reference at t = {times[bad][0]:.2f} s")
     return Mission(name, start, float(yaw0), trajectory, float(ground), specs, origin)

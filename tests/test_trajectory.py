@@ -7,6 +7,7 @@ from companion.config import ConfigError
 from companion.mission import load_mission
 from companion.trajectory import Hold, Line, PeriodicCurve, Trajectory
 
+TAKEOFF = '[[segments]]\ntype = "takeoff"\nheight = 3.0\n'
 MISSIONS = ["paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8", "waypoints"]
 
 
@@ -103,6 +104,22 @@ def test_translated_moves_positions_only():
     ('[[segments]]\ntype = "circle"\nradius = "big"\n', "segments[0].radius"),
     ('[[segments]]\ntype = "hover"\nduratoin = 3\n', "unknown key 'duratoin'"),
     ('[[segments]\n', "invalid TOML"),
+    (TAKEOFF + "yaw = nan\n", "segments[0].yaw: must be finite and in [-10, 10], got nan"),
+    (TAKEOFF + "yaw = 1e9\n", "segments[0].yaw: must be in [-10, 10], got 1000000000.0"),
+    (TAKEOFF + "yaw = 'north'\n", "segments[0].yaw: expected a number in [-10, 10]"),
+    ('[[segments]]\ntype = "waypoints"\npoints = [[1.0, 0.0, -3.0], [1.0, nan, -3.0]]\n',
+     "segments[0].points[1][1]: must be finite and in [-10000, 10000], got nan"),
+    ('[[segments]]\ntype = "waypoints"\npoints = [[1.0, 0.0, inf]]\n', "segments[0].points[0][2]: must be finite"),
+    ('[[segments]]\ntype = "waypoints"\npoints = [[1.0, 0.0]]\n', "segments[0].points[0]: expected a list of 3"),
+    ('[[segments]]\ntype = "waypoints"\nspeed = 1.0\n', "segments[0].points: required key is missing"),
+    ('[[segments]]\ntype = "hold"\nposition = [0.0, 0.0, -5.0]\nyaw = -inf\n', "segments[0].yaw: must be finite"),
+    ('start = [0.0, 0.0, nan]\n' + TAKEOFF, "start[2]: must be finite and in [-10000, 10000]"),
+    ('origin = [1e6, 0.0, 0.0]\n' + TAKEOFF, "origin[0]: must be in [-10000, 10000]"),
+    ('start_yaw = nan\n' + TAKEOFF, "start_yaw: must be finite"),
+    ('ground_height = inf\n' + TAKEOFF, "ground_height: must be finite"),
+    ('name = 3\n' + TAKEOFF, "name: expected a string, got 3"),
+    ('[[segments]]\ntype = ["hover"]\n', "segments[0].type: must be one of hold, takeoff"),
+    ('[[segments]]\ntype = "circle"\nradius = nan\n', "segments[0].radius: must be finite"),
 ])
 def test_bad_mission_files_give_one_line_errors(tmp_path, text, fragment):
     path = tmp_path / "bad.toml"
