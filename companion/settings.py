@@ -24,11 +24,11 @@ CONTROLLER_PATH = config.CONFIG_DIR / "controller.toml"
 class Limits:
     """Setpoint limits and the attitude abort threshold."""
 
-    rate_max_deg_s: tuple[float, ...] = param((220.0, 220.0, 200.0), 1.0, 2000.0, length=3,
+    rate_max_deg_s: tuple[float, ...] = param((220.0, 220.0, 200.0), 1.0, 2000.0, length=3, required=True,
                                               doc="|omega_c| per FRD axis, deg/s (MC_*RATE_MAX)")
-    thrust_min: float = param(0.0, 0.0, 0.5, doc="lowest normalised thrust in flight")
-    thrust_max: float = param(0.95, 0.1, 1.0, doc="highest normalised thrust")
-    tilt_abort_deg: float = param(60.0, 5.0, 90.0, doc="measured tilt that aborts the flight, deg")
+    thrust_min: float = param(0.0, 0.0, 0.5, required=True, doc="lowest normalised thrust in flight")
+    thrust_max: float = param(0.95, 0.1, 1.0, required=True, doc="highest normalised thrust")
+    tilt_abort_deg: float = param(60.0, 5.0, 90.0, required=True, doc="measured tilt that aborts the flight, deg")
 
     def validate(self, where: str) -> None:
         if self.thrust_min >= self.thrust_max:
@@ -40,10 +40,12 @@ class Limits:
 class Geofence:
     """A box in NED metres relative to the take-off point; crossing it lands the vehicle."""
 
-    enabled: bool = param(True)
-    min: tuple[float, ...] = param((-30.0, -30.0, -30.0), -1e4, 1e4, length=3, doc="NED m")
-    max: tuple[float, ...] = param((30.0, 30.0, 2.0), -1e4, 1e4, length=3, doc="NED m")
-    action: str = param("land", choices=("land", "px4_land"),
+    enabled: bool = param(True, required=True, doc="true or false")
+    min: tuple[float, ...] = param((-30.0, -30.0, -30.0), -1e4, 1e4, length=3, required=True,
+                                   doc="NED m from the take-off point")
+    max: tuple[float, ...] = param((30.0, 30.0, 2.0), -1e4, 1e4, length=3, required=True,
+                                   doc="NED m from the take-off point")
+    action: str = param("land", choices=("land", "px4_land"), required=True,
                         doc="land = controlled landing here; px4_land = PX4 AUTO.LAND")
 
     def validate(self, where: str) -> None:
@@ -113,18 +115,23 @@ class CompanionConfig:
 
 def load_settings(path: str | Path | None = None,
                   controller_path: str | Path = CONTROLLER_PATH) -> tuple[CompanionConfig, MsmcConfig]:
-    """(companion config, MSMC gains) from ``path`` (default config/companion.toml)."""
+    """(companion config, MSMC gains) from ``path`` (default config/companion.toml).
+
+    The vehicle-specific tables ([thrust_model], [limits], [geofence]) and their keys must be in
+    the file. ``controller_path``'s [msmc] is checked on its own first, so that its errors name
+    it; what an [msmc] overlay in ``path`` then breaks is the overlay's. The MSMC's thrust limit
+    (``[msmc] thrust_max``) is the thrust model's unless the overlay sets it.
+    """
     path = Path(path) if path is not None else DEFAULT_PATH
     table = config.read_toml(path)
     overlay = table.pop("msmc", {})
     if not isinstance(overlay, dict):
         raise ConfigError(f"{path}: msmc: expected a table, got {overlay!r}")
     companion = config.from_table(CompanionConfig, table, f"{path}:")
-    base = config.read_toml(controller_path).get("msmc", {})
-    merged = {**base, **overlay}
-    where = f"{path}: msmc" if overlay else f"{controller_path}: msmc"
+    base = config.load(MsmcConfig, controller_path, "msmc")
     unknown = sorted(set(overlay) - {f.name for f in dataclasses.fields(MsmcConfig)})
     if unknown:
         raise ConfigError(f"{path}: msmc: unknown key '{unknown[0]}'")
-    gains = config.from_table(MsmcConfig, merged, where)
+    changes = {"thrust_max": companion.thrust_model.thrust_max, **overlay}
+    gains = config.replace(base, f"{path}: msmc", **changes)
     return companion, gains

@@ -20,13 +20,16 @@ MODELS = ("linear", "quadratic")
 class ThrustModel:
     """``[thrust_model]`` of config/companion.toml."""
 
-    model: str = param("linear", choices=MODELS)
-    thrust_max: float = param(20.0, 0.1, 10000.0, doc="total thrust at full command, N")
-    factor: float = param(0.0, 0.0, 1.0, doc="quadratic share f of T = T_max((1-f)u + f u^2)")
+    model: str = param("linear", choices=MODELS, required=True, doc="how thrust grows with the command")
+    thrust_max: float = param(20.0, 0.1, 10000.0, required=True, doc="total thrust at full command, N")
+    factor: float = param(0.0, 0.0, 1.0, doc="quadratic share f of T = T_max((1-f)u + f u^2) (PX4 THR_MDL_FAC)")
 
     def validate(self, where: str) -> None:
         if self.model == "linear" and self.factor != 0.0:
             raise ConfigError(f"{where}.factor: must be 0 for model 'linear' (use model = 'quadratic'), "
+                              f"got {self.factor!r}")
+        if self.model == "quadratic" and self.factor == 0.0:
+            raise ConfigError(f"{where}.factor: must be in (0, 1] for model 'quadratic' (PX4 THR_MDL_FAC), "
                               f"got {self.factor!r}")
 
     def to_normalised(self, thrust: float) -> float:

@@ -6,7 +6,7 @@
     ack = client.command(400, 1)         # arm -> COMMAND_ACK
     mock.stop()
 
-or the ``mock_factory`` fixture, which stops every mock it started.
+or the ``mock_factory`` fixture of conftest.py, which stops every mock it started.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import pytest
 from pymavlink import mavutil
 
 REPO = Path(__file__).resolve().parent.parent
@@ -143,22 +142,6 @@ def start_mock(*args: str, instance: int = 0) -> MockHandle:
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=fd, stderr=subprocess.STDOUT, env=env)
     os.close(fd)
     return MockHandle(proc, ob_remote, gcs_remote, ob_local, gcs_local, instance + 1, Path(log))
-
-
-@pytest.fixture
-def mock_factory():
-    """``mock_factory(*cli_args) -> MockHandle``; every mock is stopped after the test."""
-    handles = []
-
-    def factory(*args: str, instance: int = 0) -> MockHandle:
-        handle = start_mock(*args, instance=instance)
-        handles.append(handle)
-        return handle
-
-    yield factory
-    for h in handles:
-        h.stop()
-        h.log_path.unlink(missing_ok=True)
 
 
 class LockstepPilot:

@@ -31,19 +31,6 @@ RMS_BOUND = 0.05
 PARAMETER_ERROR = "mass_initial = 0.8\ninertia_initial = [0.02, 0.02, 0.024]\n"
 
 
-def _config(tmp_path, msmc: str = "", replace: tuple[str, str] | None = None) -> str:
-    """config/companion.toml with extra [msmc] keys and one optional text replacement."""
-    text = (REPO / "config" / "companion.toml").read_text()
-    if msmc:
-        text += "\n[msmc]\n" + msmc
-    if replace is not None:
-        assert replace[0] in text
-        text = text.replace(*replace)
-    path = tmp_path / "companion.toml"
-    path.write_text(text)
-    return str(path)
-
-
 def _wait_for(proc, pattern: str, lines: list, timeout_lines: int = 100000) -> bool:
     for _ in range(timeout_lines):
         line = proc.stdout.readline()
@@ -71,9 +58,9 @@ def _summary_rms(stdout: str) -> dict:
             re.finditer(r"^\[.*?\]\s+(takeoff|mission|landing)\s+\d+\s+([\d.]+)\s+([\d.]+)$", stdout, re.M)}
 
 
-def test_paper_mission_with_parameter_error(tmp_path):
+def test_paper_mission_with_parameter_error(tmp_path, companion_toml):
     flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "paper"],
-                 ["--config", _config(tmp_path, PARAMETER_ERROR)], log_dir=tmp_path / "logs")
+                 ["--config", str(companion_toml(PARAMETER_ERROR))], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     c = flight.load_control(tmp_path / "csv")
     rms, mx = flight.error_after(6.0)            # the climb lasts 6 s
@@ -102,21 +89,21 @@ def test_paper_mission_with_parameter_error(tmp_path):
 
 
 @pytest.mark.parametrize("mission", ["circle", "figure8"])
-def test_trajectories_track_within_5cm(tmp_path, mission):
-    flight = fly(mission, ["--lockstep"], ["--config", _config(tmp_path, PARAMETER_ERROR)], log_dir=tmp_path / "logs")
+def test_trajectories_track_within_5cm(tmp_path, companion_toml, mission):
+    flight = fly(mission, ["--lockstep"], ["--config", str(companion_toml(PARAMETER_ERROR))], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     flight.load_control(tmp_path / "csv")
     rms, mx = flight.error_after(5.0)
     assert rms < RMS_BOUND, (rms, mx)
 
 
-def test_thrust_scale_25_percent_off(tmp_path):
+def test_thrust_scale_25_percent_off(tmp_path, companion_toml):
     """T_max configured 25 N against the true 20 N; also streams the live JSON signals meanwhile."""
     live = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     live.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     live.bind(("127.0.0.1", 0))
     live.setblocking(False)
-    config = _config(tmp_path, replace=("thrust_max = 20.0 ", "thrust_max = 25.0 "))
+    config = str(companion_toml(replace=(("thrust_max = 20.0 ", "thrust_max = 25.0 "),)))
     flight = fly("paper_takeoff_hover_land", ["--lockstep"],
                  ["--config", config, "--live-udp", f"127.0.0.1:{live.getsockname()[1]}"], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
@@ -270,9 +257,8 @@ def test_sigint_lands_under_control_and_exits_1(tmp_path):
     assert abs(c["pos_z"][-1] - c["pos_z"][0]) < 0.1
 
 
-def test_bad_config_exit_2_one_line(tmp_path):
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[geofence]\nmax = [30.0, 30.0, -1.0]\n")
+def test_bad_config_exit_2_one_line(tmp_path, companion_toml):
+    bad = companion_toml(replace=(("max = [30.0, 30.0, 2.0]", "max = [30.0, 30.0, -1.0]"),))
     flight = fly("paper_takeoff_hover_land", ["--lockstep"], ["--config", str(bad)], log_dir=tmp_path / "logs",
                  timeout=60)
     assert flight.returncode == 2

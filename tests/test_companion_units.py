@@ -154,7 +154,7 @@ class Sim:
 
     def __init__(self, mission="paper_takeoff_hover_land", cfg=None, start=(0.5, 0.5, 0.0)):
         self.cfg = cfg or CompanionConfig()
-        self.status = AutopilotStatus(system=1, component=1, autopilot=12, last_heartbeat=0.0)
+        self.status = AutopilotStatus(system=1, component=1, autopilot=12, system_status=3, last_heartbeat=0.0)
         self.mission = load_mission(mission)
         self.seq = FlightSequence(self.mission, self.cfg, self.status)
         self.t = 10.0
@@ -334,7 +334,7 @@ def test_arming_refused_gives_up():
     sim = Sim()
     sim.apply = lambda name: None if name == "arm" else Sim.apply(sim, name)
     assert sim.run_until_done(limit=100.0) == 1
-    assert sim.seq.reason == "arming refused" and not sim.seq.streaming
+    assert sim.seq.reason == "arming not confirmed" and not sim.seq.streaming
 
 
 def test_tilt_beyond_limit_hands_over_to_px4_land():
@@ -353,35 +353,33 @@ def test_phase_names_are_unique():
 
 
 # -- configuration errors ----------------------------------------------------------------------------
-@pytest.mark.parametrize("text,needle", [
-    ("[thrust_model]\nthrust_max = -3.0\n", "thrust_model.thrust_max: must be in [0.1, 10000], got -3.0"),
-    ("[limits]\nthrust_min = 0.9\nthrust_max = 0.5\n", "limits.thrust_min"),
-    ("[geofence]\nmin = [1.0, -5.0, -5.0]\n", "geofence.min/max"),
-    ("[telemetry]\nstale_timeout = 'soon'\n", "telemetry.stale_timeout: expected a number in [0.02, 5]"),
-    ("[flight]\nbogus = 1\n", "flight: unknown key 'bogus'"),
-    ("[msmc]\nk1 = 0.0\n", "msmc.k1: must be in [0.01, 50], got 0.0"),
-    ("[msmc]\nderivative_source = 'guess'\n", "msmc.derivative_source: must be one of 'attitude', 'thrust_vector'"),
-    ("[link]\nlatency_compensation = 'maybe'\n", "link.latency_compensation: must be one of 'auto', 'fixed', 'off'"),
-    ("[link]\nlatency_s = 2.0\n", "link.latency_s: must be in [0, 0.5], got 2.0"),
-    ("[thrust_model\n", "invalid TOML"),
+@pytest.mark.parametrize("replace,msmc,needle", [
+    ((("thrust_max = 20.0 ", "thrust_max = -3.0 "),), "", "thrust_model.thrust_max: must be in [0.1, 10000], got -3.0"),
+    ((("thrust_min = 0.0 ", "thrust_min = 0.9 "), ("thrust_max = 0.95", "thrust_max = 0.5")), "", "limits.thrust_min"),
+    ((("min = [-30.0, -30.0, -30.0]", "min = [1.0, -5.0, -5.0]"),), "", "geofence.min/max"),
+    ((("stale_timeout = 0.3 ", "stale_timeout = 'soon' "),), "", "telemetry.stale_timeout: expected a number in [0.02, 5]"),
+    ((("[flight]\n", "[flight]\nbogus = 1\n"),), "", "flight: unknown key 'bogus'"),
+    ((), "k1 = 0.0\n", "msmc.k1: must be in [0.01, 50], got 0.0"),
+    ((), "derivative_source = 'guess'\n", "msmc.derivative_source: must be one of 'attitude', 'thrust_vector'"),
+    ((('latency_compensation = "auto"', "latency_compensation = 'maybe'"),), "",
+     "link.latency_compensation: must be one of 'auto', 'fixed', 'off'"),
+    ((("latency_s = 0.0 ", "latency_s = 2.0 "),), "", "link.latency_s: must be in [0, 0.5], got 2.0"),
+    ((("[thrust_model]", "[thrust_model"),), "", "invalid TOML"),
 ])
-def test_bad_config_one_line_error(tmp_path, text, needle):
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
+def test_bad_config_one_line_error(companion_toml, replace, msmc, needle):
+    path = companion_toml(msmc=msmc, replace=replace)
     with pytest.raises(ConfigError) as err:
         load_settings(path)
     message = str(err.value)
     assert needle in message and str(path) in message and "\n" not in message
 
 
-def test_msmc_overlay_keeps_controller_defaults(tmp_path):
-    path = tmp_path / "c.toml"
-    path.write_text("[msmc]\nmass_initial = 0.8\n")
-    cfg, gains = load_settings(path)
+def test_msmc_overlay_keeps_controller_defaults(companion_toml):
     from companion.msmc import load_msmc_config
-    assert gains.mass_initial == 0.8 and gains.derivative_source == load_msmc_config().derivative_source
-    from companion.msmc import load_msmc_config
-    assert gains.k3 == load_msmc_config().k3 and gains.k1 == load_msmc_config().k1
+    cfg, gains = load_settings(companion_toml(msmc="mass_initial = 0.8\n"))
+    base = load_msmc_config()
+    assert gains.mass_initial == 0.8 and base.mass_initial != 0.8
+    assert (gains.derivative_source, gains.k1, gains.k3) == (base.derivative_source, base.k1, base.k3)
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -389,7 +387,7 @@ def test_msmc_overlay_keeps_controller_defaults(tmp_path):
     (["--rate", "50"], "--connect"),
     (["--connect", "udp:127.0.0.1:14550", "--sysid", "0"], "--sysid"),
     (["--connect", "udp:127.0.0.1:14550", "--live-udp", "nohost"], "--live-udp"),
-    (["--connect", "udp:127.0.0.1:14550", "--mission", "no_such_mission"], "no such file"),
+    (["--connect", "udp:127.0.0.1:14550", "--mission", "no_such_mission"], "shipped missions are circle, figure8"),
     (["--connect", "udp:127.0.0.1:14550", "--config", "/nonexistent/c.toml"], "no such file"),
 ])
 def test_cli_bad_usage_exit_2_one_line(args, needle):

@@ -80,7 +80,7 @@ def test_simulate_tool_runs_headless(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--mission", "no_such_mission"], "no such file"),
+    (["--mission", "no_such_mission"], "shipped missions are circle"),
     (["--controller-rate", "0"], "--controller-rate"),
 ])
 def test_simulate_tool_rejects_bad_input_in_one_line(tmp_path, argv, message):

@@ -3,9 +3,8 @@
 import math
 
 import pytest
-from mavlink_helpers import ACCEPTED, HOLD, LAND, OFFBOARD, POSCTL, LockstepPilot, mock_factory
+from mavlink_helpers import ACCEPTED, HOLD, LAND, OFFBOARD, POSCTL, LockstepPilot
 
-__all__ = ["mock_factory"]
 PERIOD = 0.01
 
 

@@ -4,11 +4,10 @@ import struct
 import time
 
 import pytest
-from mavlink_helpers import (ACCEPTED, FAILED, HOLD, OFFBOARD, TEMPORARILY_REJECTED, UNSUPPORTED, mock_factory,
+from mavlink_helpers import (ACCEPTED, FAILED, HOLD, OFFBOARD, TEMPORARILY_REJECTED, UNSUPPORTED,
                              px4_main_mode)
 from pymavlink.dialects.v20 import common as mavlink2
 
-__all__ = ["mock_factory"]
 SPEED = "10"
 
 

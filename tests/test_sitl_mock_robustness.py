@@ -8,10 +8,9 @@ import sys
 
 import numpy as np
 import pytest
-from mavlink_helpers import ACCEPTED, OFFBOARD, REPO, LockstepPilot, mock_factory
+from mavlink_helpers import ACCEPTED, OFFBOARD, REPO, LockstepPilot
 from pymavlink.dialects.v20 import common as mavlink2
 
-__all__ = ["mock_factory"]
 
 
 def test_random_datagrams_do_not_stop_heartbeats(mock_factory):

@@ -1,0 +1,118 @@
+"""Bad input at load time: configurations give one line naming the file, the key and the allowed range
+(missions: tests/test_trajectory.py); vehicle-specific values must be given; a dry run sends nothing
+that changes the vehicle; a failed connect leaves no log; the values in effect are printed at start."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from companion import cli, config
+from companion.config import ConfigError
+from companion.mission import load_mission
+from companion.settings import load_settings
+from sitl_mock.vehicle import load_vehicle
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_unknown_mission_and_vehicle_names_list_the_shipped_ones():
+    with pytest.raises(ConfigError) as err:
+        load_mission("no_such_mission")
+    assert "no mission named 'no_such_mission'" in str(err.value)
+    for name in ("circle", "figure8", "paper_stabilize", "paper_takeoff_hover_land", "waypoints"):
+        assert name in str(err.value)
+    with pytest.raises(ConfigError, match="no vehicle named 'tank'.*default, sih"):
+        load_vehicle("tank")
+
+
+@pytest.mark.parametrize("table, key", [
+    ("[thrust_model]", "thrust_model"), ("[geofence]", "geofence"), ("[limits]", "limits")])
+def test_a_missing_vehicle_table_is_an_error(companion_toml, table, key):
+    text = (REPO / "config" / "companion.toml").read_text()
+    start = text.index(table)
+    end = text.index("\n[", start + 1)
+    path = companion_toml(replace=((text[start:end], ""),))
+    with pytest.raises(ConfigError) as err:
+        load_settings(path)
+    assert f"{path}: {key}: required table is missing" in str(err.value)
+
+
+@pytest.mark.parametrize("line, key", [
+    ("thrust_max = 20.0 ", "thrust_model.thrust_max"), ('model = "linear"', "thrust_model.model"),
+    ("max = [30.0, 30.0, 2.0]", "geofence.max"), ('action = "land"', "geofence.action"),
+    ("enabled = true", "geofence.enabled"), ("tilt_abort_deg = 60.0", "limits.tilt_abort_deg"),
+    ("rate_max_deg_s = [220.0, 220.0, 200.0]", "limits.rate_max_deg_s"),
+])
+def test_a_missing_vehicle_value_is_an_error(companion_toml, line, key):
+    path = companion_toml(replace=((line, "# removed"),))
+    with pytest.raises(ConfigError) as err:
+        load_settings(path)
+    assert f"{key}: required key is missing" in str(err.value) and str(path) in str(err.value)
+
+
+def test_msmc_thrust_limit_follows_the_thrust_model(companion_toml):
+    _, gains = load_settings(companion_toml(replace=(("thrust_max = 20.0 ", "thrust_max = 32.0 "),)))
+    assert gains.thrust_max == 32.0
+    _, gains = load_settings(companion_toml(replace=(("thrust_max = 20.0 ", "thrust_max = 32.0 "),),
+                                            msmc="thrust_max = 30.0\n"))
+    assert gains.thrust_max == 30.0
+
+
+def test_controller_file_errors_name_the_controller_file(tmp_path, companion_toml):
+    controller = tmp_path / "controller.toml"
+    controller.write_text((REPO / "config" / "controller.toml").read_text().replace("k1 = 1.5 ", "k1 = -1.0 "))
+    overlay = companion_toml(msmc="mass_initial = 0.8\n")
+    with pytest.raises(ConfigError) as err:
+        load_settings(overlay, controller_path=controller)
+    assert str(err.value).startswith(f"{controller}: msmc.k1: must be in [0.01, 50]")
+    with pytest.raises(ConfigError) as err:           # what the overlay breaks is the overlay's
+        load_settings(companion_toml(msmc="mass_initial = 50.0\n"))
+    assert "companion_" in str(err.value) and "mass_range: must contain mass_initial=50" in str(err.value)
+
+
+def test_bad_cascade_table_is_one_line_not_a_traceback(tmp_path, monkeypatch, capsys):
+    shipped = config.CONFIG_DIR
+    bad = tmp_path / "config"
+    bad.mkdir()
+    (bad / "controller.toml").write_text((shipped / "controller.toml").read_text().replace(
+        "xy_p = 1.5 ", "xy_p = 'fast' "))
+    mission = str(shipped / "missions" / "circle.toml")
+    monkeypatch.setattr(config, "CONFIG_DIR", bad)
+    code = cli.main(["--connect", "udpout:127.0.0.1:9", "--controller", "cascade", "--mission", mission,
+                     "--log-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and f"{bad / 'controller.toml'}: cascade.xy_p: expected a number" in err
+
+
+def test_failed_connect_leaves_no_log(tmp_path):
+    logs = tmp_path / "logs"
+    proc = subprocess.run([sys.executable, "-m", "companion.cli", "--connect", str(tmp_path / "ttyNONE"),
+                           "--log-dir", str(logs), "--yes"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "cannot open" in proc.stderr and len(proc.stderr.splitlines()) == 1
+    assert not logs.exists() or not any(logs.iterdir())
+
+
+def test_dry_run_changes_nothing_on_the_vehicle_and_prints_the_values_in_effect(tmp_path, mock_factory):
+    mock = mock_factory("--speed", "2", "--quiet", instance=21)
+    proc = subprocess.run([sys.executable, "-m", "companion.cli", "--connect", f"udpin:127.0.0.1:{mock.onboard_port}",
+                           "--dry-run", "--log-dir", str(tmp_path)], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "dry run: checks passed" in proc.stdout
+    assert "thrust model linear, thrust_max 20 N" in proc.stdout
+    assert "geofence min [-30.0, -30.0, -30.0] max [30.0, 30.0, 2.0] m NED" in proc.stdout
+    assert "controller msmc: m_hat0 1 kg" in proc.stdout
+    (log,) = tmp_path.glob("*.tlog")
+    mlog = mavutil.mavlink_connection(str(log), dialect="common")
+    sent = []
+    while (m := mlog.recv_msg()) is not None:
+        if m.get_type() != "BAD_DATA" and m.get_srcComponent() == 191:
+            sent.append(m.get_type())
+    assert "HEARTBEAT" in sent
+    assert not {"COMMAND_LONG", "COMMAND_INT", "SET_ATTITUDE_TARGET", "PARAM_SET", "SET_MODE"} & set(sent)
