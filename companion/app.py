@@ -54,6 +54,7 @@ class Options:
     yes: bool = False
     live_udp: tuple[str, int] | None = None
     quiet: bool = False
+    config_file: str = "config/companion.toml"
 
 
 class Companion:
@@ -93,10 +94,11 @@ class Companion:
 
     # -- lifecycle ---------------------------------------------------------------------------
     def run(self) -> int:
-        self.tlog = TlogWriter(self.log_path)
+        """Open the link (a LinkError leaves no log behind), then the log, then fly."""
+        self.link = MavLink(self.opt.connect, self.opt.sysid or 1, self.opt.compid, self.opt.baud)
         try:
-            self.link = MavLink(self.opt.connect, self.opt.sysid or 1, self.opt.compid, self.opt.baud,
-                                tlog=self.tlog.write)
+            self.tlog = TlogWriter(self.log_path)
+            self.link.tlog = self.tlog.write
             self.operator.link = self.link
             self.step.link = self.link
             self.commands = CommandSender(self.link, self.cfg.link.command_timeout, self.cfg.link.command_retries)
@@ -108,13 +110,15 @@ class Companion:
         finally:
             if self.live is not None:
                 self.live.close()
-            if self.link is not None:
-                self.link.close()
-            self.tlog.close()
+            self.link.close()
+            if self.tlog is not None:
+                self.tlog.close()
         return code
 
     def _run(self) -> int:
         self.say(f"log: {self.log_path}", log=False)
+        for line in report.settings_lines(self.cfg, self.step.controller, self.opt.config_file):
+            self.say(line)
         self.step.warm_up(self.flight)
         if not self._wait_heartbeat():
             return EXIT_ABORTED
@@ -174,6 +178,10 @@ class Companion:
         return False
 
     def _request_telemetry(self, now: float) -> None:
+        """SET_MESSAGE_INTERVAL for what the loop flies on (and caps the rest); nothing in a dry run."""
+        self._telemetry_requested_at = now
+        if self.opt.dry_run:
+            return
         if self.telemetry.source == "odometry":
             self.commands.set_message_interval(mavlink2.MAVLINK_MSG_ID_ODOMETRY, self.opt.rate, now)
         else:
@@ -187,7 +195,6 @@ class Companion:
                                             if self.telemetry.source == "odometry" else ())
             for message_id in unused:
                 self.commands.set_message_interval(message_id, cap, now)
-        self._telemetry_requested_at = now
 
     def _wait_ready(self) -> bool:
         deadline = time.monotonic() + self.cfg.flight.state_timeout
@@ -272,13 +279,18 @@ class Companion:
 
     def _on_statustext(self, msg, text: str) -> None:
         self.say(f"PX4: {text.strip()}", log=False)
+        now = time.monotonic()
+        self._handle(self.flight.on_statustext(text, msg.severity, now), now)
 
     def _on_fresh_state(self, arrival: float, now: float) -> None:
         t, state = self.telemetry.time, self.telemetry.state
         self._handle(self.flight.on_state(t, state, now), now)
         if not self.flight.streaming or not self.step.due(t):
             return
-        kind = self.step.run(t, state, self.flight, arrival)
+        kind, sent = self.step.run(t, state, self.flight, arrival)
+        if not sent:
+            self._handle(self.flight.setpoint_refused(now), now)
+            return
         if self.live is not None:
             self.live.send(t, self.flight.phase, self.step.record, kind is SetpointKind.CONTROL, self.step.last_error)
 

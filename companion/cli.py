@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         from companion.controllers import companion_controller
         from companion.link import LinkError
         from companion.mission import load_mission
-        from companion.settings import load_settings
+        from companion.settings import DEFAULT_PATH, load_settings
     except Exception as exc:  # a broken installation
         print(f"companion: error: cannot import the companion: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -112,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=args.log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
-                      live_udp=args.live_udp, quiet=args.quiet)
+                      live_udp=args.live_udp, quiet=args.quiet,
+                      config_file=str(args.config) if args.config else f"{DEFAULT_PATH} (default)")
     app = Companion(options, cfg, controller, mission)
     try:
         return app.run()

@@ -77,8 +77,12 @@ class ControlStep:
             return min(self.timesync.rtt_ns * 1e-9, MAX_AUTO_HORIZON_S)
         return 0.0
 
-    def run(self, t: float, state: VehicleState, flight: FlightSequence, arrival: float) -> SetpointKind:
-        """Send the setpoint for the state at autopilot time t [s] (received at ``arrival``, perf_counter s)."""
+    def run(self, t: float, state: VehicleState, flight: FlightSequence, arrival: float) -> tuple[SetpointKind, bool]:
+        """Send the setpoint for the state at autopilot time t [s] (received at ``arrival``, perf_counter s).
+
+        Returns the kind of setpoint and whether it went out: a non-finite one never does (it is
+        only logged), and the caller must stop control.
+        """
         self.t_last_step = t
         kind = flight.setpoint_kind
         rec = self.record
@@ -89,10 +93,12 @@ class ControlStep:
         else:
             omega_c[:] = 0.0
             thrust = self.last_thrust * flight.cut_fraction(t) if kind is SetpointKind.CUT else 0.0
-        self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]), float(omega_c[2]), thrust)
+        sent = self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]), float(omega_c[2]),
+                                         thrust)
         latency = time.perf_counter() - arrival
-        self.latencies[self.steps % LATENCY_SAMPLES] = latency
-        self.steps += 1
+        if sent:
+            self.latencies[self.steps % LATENCY_SAMPLES] = latency
+            self.steps += 1
         rec.set("pos", state.position)
         rec.set("vel", state.velocity)
         rec.set("sigma", state.sigma)
@@ -103,7 +109,7 @@ class ControlStep:
         rec.set("t_mission", flight.mission_time(t) if flight.t0 is not None else math.nan)
         rec.set("latency_ms", latency * 1e3)
         self.link.log_debug_float_array(int(t * 1e6), CONTROL_ARRAY_NAME, CONTROL_ARRAY_ID, rec.data)
-        return kind
+        return kind, sent
 
     def _control(self, t: float, state: VehicleState, flight: FlightSequence) -> float:
         """The controller's setpoint into ``omega_c``; returns the normalised thrust."""
@@ -115,6 +121,9 @@ class ControlStep:
                                    self.saturated)
         omega_c = self.omega_c
         np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
+        if not (math.isfinite(out.thrust) and np.isfinite(out.omega_c).all()):
+            self.record.set("T_d", out.thrust)
+            return math.nan                 # refused at the wire; the caller stops control
         raw = self.cfg.thrust_model.to_normalised(out.thrust)
         lim = self.cfg.limits
         thrust = min(max(raw, lim.thrust_min), lim.thrust_max)

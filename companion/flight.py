@@ -14,6 +14,7 @@ mission -> landing -> landed (thrust cut) -> disarming -> done; aborts go to
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import Enum, StrEnum
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from companion.mission import Mission
 from companion.mrp import mrp_to_dcm
-from companion.px4 import Mode
+from companion.px4 import Mode, mavlink2
 from companion.settings import CompanionConfig
 from companion.state import Reference, VehicleState
 from companion.system import LANDED_STATE_ON_GROUND, AutopilotStatus
@@ -56,6 +57,9 @@ FLYING = (Phase.TAKEOFF, Phase.MISSION, Phase.LANDING)
 ARMED_PHASES = FLYING + (Phase.LANDED, Phase.DISARMING)
 STREAMING_PHASES = (Phase.STREAMING, Phase.OFFBOARD_REQUESTED, Phase.ARMING) + ARMED_PHASES
 SETTLE_ON_GROUND = 2.0
+REFUSALS = (mavlink2.MAV_RESULT_DENIED, mavlink2.MAV_RESULT_TEMPORARILY_REJECTED)
+REASON_BEFORE_S = 1.0        # a STATUSTEXT this long before a refusal explains it
+REASON_AFTER_S = 0.5         # wait this long after a refusal for PX4's STATUSTEXT
 
 
 class ActionKind(Enum):
@@ -153,6 +157,11 @@ class FlightSequence:
         self._abort_mode: Mode | None = None
         self._abort_wait_disarm = False
         self._abort_deadline = math.inf
+        self._arming_wall = 0.0
+        self._arming_t = -math.inf
+        self._arm_sent = False
+        self._texts: deque = deque(maxlen=16)         # (wall s, text) of PX4's warnings and errors
+        self._refused: tuple[str, float] | None = None   # (what, wall s) waiting for PX4's reason
 
     # -- helpers ---------------------------------------------------------------------------
     def _set_phase(self, phase: Phase, actions: list, event: str | None = None) -> None:
@@ -275,9 +284,12 @@ class FlightSequence:
         st = self.status
         if self.exit_code is not None:
             return actions
+        if self._refused is not None:
+            return actions
         if self.phase == Phase.OFFBOARD_REQUESTED and st.in_offboard:
             self._set_phase(Phase.ARMING, actions, "offboard")
-            self._command(Command.ARM, now, actions)
+            self._arming_wall, self._arming_t, self._arm_sent = now, self.t_last, False
+            self._maybe_arm(now, actions)
             return actions
         if self.phase in (Phase.ARMING,) + ARMED_PHASES and not st.in_offboard:
             actions.append(Action(ActionKind.SAY, f"vehicle left OFFBOARD (now {st.mode}): operator or failsafe "
@@ -286,6 +298,8 @@ class FlightSequence:
         if self.phase == Phase.ARMING and st.armed:
             self._start_flight(actions)
             return actions
+        if self.phase == Phase.ARMING:
+            self._maybe_arm(now, actions)
         if self.phase in FLYING and not st.armed:
             actions.append(Action(ActionKind.SAY, "the vehicle disarmed in flight"))
             return self._finish(1, "disarmed by the vehicle", actions)
@@ -315,10 +329,62 @@ class FlightSequence:
         first = Phase(self.trajectory.phase_at(0.0))
         self._set_phase(first, actions, first)
 
-    def on_command_result(self, name: str, result: int | None, now: float) -> list:
-        """A final COMMAND_ACK result (None = none after every retry); modes are confirmed from heartbeats."""
+    def _maybe_arm(self, now: float, actions: list) -> None:
+        """Send the arm command once PX4 says it can arm (heartbeat system_status STANDBY)."""
+        if not self._arm_sent and self.status.system_status == mavlink2.MAV_STATE_STANDBY:
+            self._arm_sent = True
+            self._command(Command.ARM, now, actions)
+
+    def on_statustext(self, text: str, severity: int, now: float) -> list:
+        """A whole STATUSTEXT from the autopilot; warnings and errors explain refusals."""
         actions: list = []
-        if result not in (0, None):
+        if severity > mavlink2.MAV_SEVERITY_WARNING:
+            return actions
+        self._texts.append((now, text.strip()))
+        if self._refused is not None and self.exit_code is None:
+            return self._end_refused(text.strip(), actions)
+        return actions
+
+    def _end_refused(self, reason: str, actions: list) -> list:
+        what, _ = self._refused
+        actions.append(Action(ActionKind.SAY, f"PX4 refused {what}: {reason}"))
+        return self._finish(1, f"{what} refused: {reason}", actions)
+
+    def _recent_reason(self, now: float) -> str | None:
+        for wall, text in reversed(self._texts):
+            if now - wall <= REASON_BEFORE_S:
+                return text
+        return None
+
+    def setpoint_refused(self, now: float) -> list:
+        """The control step produced a non-finite setpoint, which was not sent: stop control, PX4 Hold."""
+        actions: list = []
+        if self.exit_code is not None or not self.streaming:
+            return actions
+        why = "the controller gave a non-finite setpoint (not sent)"
+        if not self.status.armed:
+            actions.append(Action(ActionKind.SAY, f"{why}: stopped control (vehicle disarmed)"))
+            self.result_code = 1
+            return self._finish(1, why, actions)
+        return self._abort_to_px4(Mode.HOLD, why, now, actions)
+
+    def on_command_result(self, name: str, result: int | None, now: float) -> list:
+        """A final COMMAND_ACK result (None = none after every retry); modes are confirmed from heartbeats.
+
+        A DENIED or TEMPORARILY_REJECTED arm or OFFBOARD request ends the attempt at once, with
+        PX4's STATUSTEXT as the reason (sent before the ack, or within REASON_AFTER_S after it).
+        """
+        actions: list = []
+        refused = result in REFUSALS and self.exit_code is None and self._refused is None and (
+            (name == Command.ARM and self.phase == Phase.ARMING)
+            or (name == Command.OFFBOARD and self.phase == Phase.OFFBOARD_REQUESTED))
+        if refused:
+            self._refused = ("arming" if name == Command.ARM else "the switch to OFFBOARD", now)
+            reason = self._recent_reason(now)
+            if reason is not None:
+                return self._end_refused(reason, actions)
+            return actions
+        if result not in (mavlink2.MAV_RESULT_ACCEPTED, None):
             actions.append(Action(ActionKind.SAY, f"PX4 answered {name} with result {result}"))
         return actions
 
@@ -386,6 +452,10 @@ class FlightSequence:
         if self.exit_code is not None:
             return actions
         fl, st = self.cfg.flight, self.status
+        if self._refused is not None:
+            if now - self._refused[1] > REASON_AFTER_S:
+                return self._end_refused("no reason given", actions)
+            return actions
         if self.phase in STREAMING_PHASES:
             age = now - self.last_state_wall if self.last_state_wall is not None else math.inf
             hb_age = now - st.last_heartbeat if st.last_heartbeat is not None else math.inf
@@ -414,10 +484,16 @@ class FlightSequence:
                 return self._finish(1, "OFFBOARD refused", actions)
             self._command(Command.OFFBOARD, now, actions, first=False)
         elif self.phase == Phase.ARMING:
-            if max(now - self._first_command_wall, self.t_last - self._first_command_t) > fl.arm_timeout:
-                actions.append(Action(ActionKind.SAY, f"PX4 did not arm within {fl.arm_timeout:g} s"))
-                return self._finish(1, "arming refused", actions)
-            self._command(Command.ARM, now, actions, first=False)
+            if max(now - self._arming_wall, self.t_last - self._arming_t) > fl.arm_timeout:
+                if self._arm_sent:
+                    actions.append(Action(ActionKind.SAY, f"PX4 did not arm within {fl.arm_timeout:g} s"))
+                    return self._finish(1, "arming not confirmed", actions)
+                reason = self._texts[-1][1] if self._texts else "no reason given"
+                actions.append(Action(ActionKind.SAY, f"PX4 was not ready to arm within {fl.arm_timeout:g} s "
+                                                      f"(system_status {st.system_status}): {reason}"))
+                return self._finish(1, f"not ready to arm: {reason}", actions)
+            if self._arm_sent:
+                self._command(Command.ARM, now, actions, first=False)
         elif self.phase == Phase.DISARMING:
             if max(now - self._first_command_wall, self.t_last - self._first_command_t) > fl.disarm_timeout:
                 actions.append(Action(ActionKind.SAY, "PX4 did not disarm; it will disarm itself on the ground"))

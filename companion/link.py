@@ -9,6 +9,7 @@ One ``send_*``/``log_*`` function per message.
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import time
@@ -125,11 +126,18 @@ class MavLink:
                                 0, 0, mavlink.MAV_STATE_ACTIVE)
 
     def send_body_rates(self, time_boot_ms: int, roll_rate: float, pitch_rate: float, yaw_rate: float,
-                        thrust: float) -> None:
-        """SET_ATTITUDE_TARGET, type_mask 128: body rates [rad/s, FRD] and normalised thrust [0, 1]."""
+                        thrust: float) -> bool:
+        """SET_ATTITUDE_TARGET, type_mask 128: body rates [rad/s, FRD] and normalised thrust [0, 1].
+
+        A setpoint with a non-finite rate or a thrust outside [0, 1] is never sent: returns False.
+        """
+        if not (math.isfinite(roll_rate) and math.isfinite(pitch_rate) and math.isfinite(yaw_rate)
+                and 0.0 <= thrust <= 1.0):
+            return False
         self.mav.set_attitude_target_send(time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component,
                                           ATTITUDE_IGNORE, IDENTITY_QUATERNION, roll_rate, pitch_rate,
                                           yaw_rate, thrust)
+        return True
 
     def send_command_long(self, command: int, params: tuple, confirmation: int = 0) -> None:
         """COMMAND_LONG to the autopilot; ``params`` are up to seven floats."""

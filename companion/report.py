@@ -7,8 +7,33 @@ from pathlib import Path
 import numpy as np
 
 from companion.control_step import LATENCY_SAMPLES, ControlStep
+from companion.controllers import Controller
 from companion.flight import FlightSequence, Phase
+from companion.settings import CompanionConfig
 from companion.system import Telemetry, TimeSync
+
+
+def settings_lines(cfg: CompanionConfig, controller: Controller, config_file: str) -> list[str]:
+    """The values in effect that depend on the vehicle (and the controller's model of it)."""
+    tm, lim, fence = cfg.thrust_model, cfg.limits, cfg.geofence
+    model = tm.model if tm.model == "linear" else f"quadratic (factor {tm.factor:g})"
+    rates = "/".join(f"{v:g}" for v in lim.rate_max_deg_s)
+    lines = [f"config: {config_file}",
+             f"  thrust model {model}, thrust_max {tm.thrust_max:g} N; limits: body rates {rates} deg/s, "
+             f"thrust {lim.thrust_min:g}..{lim.thrust_max:g}, tilt abort {lim.tilt_abort_deg:g} deg",
+             "  geofence " + (f"min {list(fence.min)} max {list(fence.max)} m NED from the take-off point, "
+                              f"action {fence.action}" if fence.enabled else "OFF"),
+             f"  telemetry stale after {cfg.telemetry.stale_timeout:g} s, heartbeat lost after "
+             f"{cfg.link.heartbeat_lost:g} s; latency compensation {cfg.link.latency_compensation}"
+             + (f" {cfg.link.latency_s:g} s" if cfg.link.latency_compensation == "fixed" else "")]
+    c = controller.config
+    if controller.name == "msmc":
+        lines.append(f"  controller msmc: m_hat0 {c.mass_initial:g} kg in [{c.mass_range[0]:g}, {c.mass_range[1]:g}], "
+                     f"xi_hat0 {list(c.inertia_initial)} kg m^2, thrust limit {c.thrust_max:g} N, "
+                     f"tilt limit {c.tilt_max_deg:g} deg")
+    else:
+        lines.append(f"  controller {controller.name}: model mass {c.mass:g} kg, thrust limit {c.thrust_max:g} N")
+    return lines
 
 
 def status_line(flight: FlightSequence, step: ControlStep) -> str | None:

@@ -94,8 +94,12 @@ class CommandSender:
     One command per MAV_CMD id in flight (an ack names only the id). A new request for the
     same id replaces it, unless ``queue`` is set: then it waits for the one in flight to end
     (SET_MESSAGE_INTERVAL for several messages). ``results`` collects every final outcome
-    for the caller to read and clear.
+    for the caller to read and clear. PX4 may ack DO_SET_MODE ACCEPTED at once and send the
+    real result after it (facts §2): a refusal that follows an accepted ack within
+    ``LATE_ACK_S`` is a result too.
     """
+
+    LATE_ACK_S = 2.0
 
     def __init__(self, link, timeout: float = 0.5, retries: int = 3):
         self.link = link
@@ -104,6 +108,7 @@ class CommandSender:
         self.pending: dict[int, PendingCommand] = {}
         self.queued: dict[int, list[PendingCommand]] = {}
         self.results: list[CommandResult] = []
+        self._accepted: dict[int, tuple[str, float]] = {}     # command -> (name, when) of the last ACCEPTED
 
     def send(self, name: str, command: int, params: tuple, now: float, queue: bool = False) -> None:
         if queue and command in self.pending:
@@ -124,11 +129,20 @@ class CommandSender:
     def on_ack(self, msg, now: float = 0.0) -> CommandResult | None:
         pending = self.pending.get(msg.command)
         if pending is None:
-            return None
+            late = self._accepted.get(msg.command)
+            if late is None or msg.result in (mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_IN_PROGRESS) \
+                    or now - late[1] > self.LATE_ACK_S:
+                return None
+            del self._accepted[msg.command]
+            result = CommandResult(late[0], msg.command, msg.result)
+            self.results.append(result)
+            return result
         if msg.result == mavlink2.MAV_RESULT_IN_PROGRESS:
             pending.sent_at = math.inf
             return None
         result = CommandResult(pending.name, msg.command, msg.result)
+        if msg.result == mavlink2.MAV_RESULT_ACCEPTED:
+            self._accepted[msg.command] = (pending.name, now)
         self._finish(msg.command, result, now)
         return result
 
