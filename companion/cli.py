@@ -51,6 +51,16 @@ def _latency(text: str) -> str:
     return text
 
 
+def _baud(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of bit/s in [50, 10000000], got {text!r}") from None
+    if not 50 <= value <= 10_000_000:
+        raise argparse.ArgumentTypeError(f"must be in [50, 10000000] bit/s, got {text}")
+    return value
+
+
 def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -64,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", required=True, metavar="URL",
                    help="pymavlink connection string: udp:HOST:PORT (listen), udpin:, udpout:, tcp:HOST:PORT, "
                         "or a serial device (/dev/ttyACM0, with --baud)")
-    p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    p.add_argument("--baud", type=_baud, default=57600, help="serial baud rate (default 57600)")
     p.add_argument("--mission", default="paper_takeoff_hover_land", metavar="FILE",
                    help="mission TOML file or name in config/missions (default: the paper's take-off, hover, landing)")
     p.add_argument("--config", default=None, metavar="FILE",
