@@ -12,6 +12,7 @@ prompt), ``Interrupts`` (signals), ``LiveStream`` (``--live-udp``) and ``report`
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -55,6 +56,8 @@ class Options:
     live_udp: tuple[str, int] | None = None
     quiet: bool = False
     config_file: str = "config/companion.toml"
+    log_level: str = "info"
+    log_file: bool = False
 
 
 class Companion:
@@ -71,7 +74,7 @@ class Companion:
         self.telemetry = Telemetry(TelemetryLimits(tl.max_position, tl.max_speed, tl.max_rate), source)
         self.timesync = TimeSync()
         self.step = ControlStep(controller, cfg, options.rate, self.timesync)
-        self.operator = Operator(options.quiet)
+        self.operator = Operator(options.quiet, options.log_level)
         self.interrupts = Interrupts()
         self.log_path = new_log_path(options.log_dir)
         self.tlog: TlogWriter | None = None
@@ -83,8 +86,8 @@ class Companion:
         self._telemetry_requested_at = math.inf
 
     # -- output ----------------------------------------------------------------------------
-    def say(self, text: str, log: bool = True) -> None:
-        self.operator.say(text, log)
+    def say(self, text: str, log: bool = True, level: int = logging.INFO) -> None:
+        self.operator.say(text, log, level)
 
     def event(self, name: str) -> None:
         fl = self.flight
@@ -99,6 +102,8 @@ class Companion:
         try:
             self.tlog = TlogWriter(self.log_path)
             self.link.tlog = self.tlog.write
+            if self.opt.log_file:
+                self.operator.open_file(self.log_path.with_suffix(".log"))
             self.operator.link = self.link
             self.step.link = self.link
             self.commands = CommandSender(self.link, self.cfg.link.command_timeout, self.cfg.link.command_retries)
@@ -113,10 +118,12 @@ class Companion:
             self.link.close()
             if self.tlog is not None:
                 self.tlog.close()
+            self.operator.close()
         return code
 
     def _run(self) -> int:
-        self.say(f"log: {self.log_path}", log=False)
+        self.say(f"log: {self.log_path}" + (f" and {self.operator.log_file}" if self.operator.log_file else ""),
+                 log=False)
         for line in report.settings_lines(self.cfg, self.step.controller, self.opt.config_file):
             self.say(line)
         self.step.warm_up(self.flight)
@@ -128,7 +135,7 @@ class Companion:
         problems = self._preflight_report()
         if problems:
             for p in problems:
-                self.say(f"check failed: {p}")
+                self.say(f"check failed: {p}", level=logging.WARNING)
             return EXIT_ABORTED
         if self.opt.dry_run:
             self.say("dry run: checks passed, no control sent")
@@ -174,7 +181,8 @@ class Companion:
                              f"{self.link.source[0]}/{self.link.source[1]}")
                     return True
         self.say(f"no PX4 heartbeat (component 1) on {self.opt.connect} within "
-                 f"{self.cfg.link.heartbeat_timeout:g} s: is the vehicle connected and the address right?")
+                 f"{self.cfg.link.heartbeat_timeout:g} s: is the vehicle connected and the address right?",
+                 level=logging.ERROR)
         return False
 
     def _request_telemetry(self, now: float) -> None:
@@ -203,7 +211,7 @@ class Companion:
             if self.flight.phase == Phase.READY:
                 return True
         self.say(f"no valid vehicle state within {self.cfg.flight.state_timeout:g} s "
-                 f"(rejected: {self.telemetry.rejected or 'none'})")
+                 f"(rejected: {self.telemetry.rejected or 'none'})", level=logging.ERROR)
         return False
 
     def _preflight_report(self) -> list[str]:
@@ -278,7 +286,7 @@ class Companion:
         self._handle(self.flight.on_heartbeat(now), now)
 
     def _on_statustext(self, msg, text: str) -> None:
-        self.say(f"PX4: {text.strip()}", log=False)
+        self.operator.px4(text.strip(), msg.severity)
         now = time.monotonic()
         self._handle(self.flight.on_statustext(text, msg.severity, now), now)
 
@@ -306,6 +314,8 @@ class Companion:
         if self.commands.results:
             results, self.commands.results = self.commands.results, []
             for r in results:
+                self.operator.debug(f"command {r.name} ({r.command}): "
+                                    f"{'no ack' if r.result is None else f'result {r.result}'}")
                 self._handle(self.flight.on_command_result(r.name, r.result, now), now)
 
     def _handle(self, actions: list[Action], now: float) -> None:
@@ -314,12 +324,16 @@ class Companion:
                 self.event(str(a.value))
             elif a.kind is ActionKind.SAY:
                 self.say(str(a.value))
+            elif a.kind is ActionKind.WARN:
+                self.say(str(a.value), level=logging.WARNING)
             elif a.kind is ActionKind.COMMAND:
                 self._command(a.value, now)
             elif a.kind is ActionKind.FINISH:
-                self.say(f"finished ({'completed' if a.value == 0 else 'aborted'}: {self.flight.reason})")
+                self.say(f"finished ({'completed' if a.value == 0 else 'aborted'}: {self.flight.reason})",
+                         level=logging.INFO if a.value == 0 else logging.WARNING)
 
     def _command(self, command: Command, now: float) -> None:
+        self.operator.debug(f"command {command}")
         if command.mode is not None:
             self.commands.set_mode(command.mode, now)
             if command is Command.LAND and self.flight.exit_code is not None:

@@ -93,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latency-compensation", type=_latency, default=None, metavar="auto|off|SECONDS",
                    help="predict the state over the link latency (default: [link] of the config)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                   help="least severe lines shown and written (default info)")
+    p.add_argument("--log-file", action="store_true",
+                   help="also write the lines, with date and level, to LOG_DIR/<stamp>.log beside the .tlog")
     return p
 
 
@@ -122,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=args.log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
-                      live_udp=args.live_udp, quiet=args.quiet,
+                      live_udp=args.live_udp, quiet=args.quiet, log_level=args.log_level, log_file=args.log_file,
                       config_file=str(args.config) if args.config else f"{DEFAULT_PATH} (default)")
     app = Companion(options, cfg, controller, mission)
     try:

@@ -67,6 +67,7 @@ class ActionKind(Enum):
 
     EVENT = "event"          # a phase line (value: the event name)
     SAY = "say"              # an operator line (value: the text)
+    WARN = "warn"            # an operator line about a problem (value: the text)
     COMMAND = "command"      # a PX4 command (value: a ``Command``)
     FINISH = "finish"        # the end of the flight (value: the exit code)
 
@@ -237,7 +238,7 @@ class FlightSequence:
         if self.exit_code is not None:
             return actions
         if self.interrupts >= 2:
-            actions.append(Action(ActionKind.SAY, "second interrupt: commanding PX4 Land and exiting"))
+            actions.append(Action(ActionKind.WARN, "second interrupt: commanding PX4 Land and exiting"))
             if self.status.armed:
                 actions.append(Action(ActionKind.COMMAND, Command.LAND))
             return self._finish(1, "interrupted twice", actions)
@@ -268,7 +269,7 @@ class FlightSequence:
         self.streaming = False
         self.result_code = 1
         self.reason = why
-        actions.append(Action(ActionKind.SAY, f"{why}: stopped control, commanding PX4 {mode.name}"))
+        actions.append(Action(ActionKind.WARN, f"{why}: stopped control, commanding PX4 {mode.name}"))
         self._abort_mode = mode
         self._abort_wait_disarm = wait_disarm
         self._abort_deadline = now + (self.cfg.flight.abort_timeout if wait_disarm
@@ -292,7 +293,7 @@ class FlightSequence:
             self._maybe_arm(now, actions)
             return actions
         if self.phase in (Phase.ARMING,) + ARMED_PHASES and not st.in_offboard:
-            actions.append(Action(ActionKind.SAY, f"vehicle left OFFBOARD (now {st.mode}): operator or failsafe "
+            actions.append(Action(ActionKind.WARN, f"vehicle left OFFBOARD (now {st.mode}): operator or failsafe "
                                          "override, yielding control"))
             return self._finish(1, f"override: mode changed to {st.mode}", actions)
         if self.phase == Phase.ARMING and st.armed:
@@ -301,7 +302,7 @@ class FlightSequence:
         if self.phase == Phase.ARMING:
             self._maybe_arm(now, actions)
         if self.phase in FLYING and not st.armed:
-            actions.append(Action(ActionKind.SAY, "the vehicle disarmed in flight"))
+            actions.append(Action(ActionKind.WARN, "the vehicle disarmed in flight"))
             return self._finish(1, "disarmed by the vehicle", actions)
         if self.phase in (Phase.LANDED, Phase.DISARMING) and not st.armed:
             actions.append(Action(ActionKind.EVENT, "disarmed"))
@@ -347,7 +348,7 @@ class FlightSequence:
 
     def _end_refused(self, reason: str, actions: list) -> list:
         what, _ = self._refused
-        actions.append(Action(ActionKind.SAY, f"PX4 refused {what}: {reason}"))
+        actions.append(Action(ActionKind.WARN, f"PX4 refused {what}: {reason}"))
         return self._finish(1, f"{what} refused: {reason}", actions)
 
     def _recent_reason(self, now: float) -> str | None:
@@ -363,7 +364,7 @@ class FlightSequence:
             return actions
         why = "the controller gave a non-finite setpoint (not sent)"
         if not self.status.armed:
-            actions.append(Action(ActionKind.SAY, f"{why}: stopped control (vehicle disarmed)"))
+            actions.append(Action(ActionKind.WARN, f"{why}: stopped control (vehicle disarmed)"))
             self.result_code = 1
             return self._finish(1, why, actions)
         return self._abort_to_px4(Mode.HOLD, why, now, actions)
@@ -385,7 +386,7 @@ class FlightSequence:
                 return self._end_refused(reason, actions)
             return actions
         if result not in (mavlink2.MAV_RESULT_ACCEPTED, None):
-            actions.append(Action(ActionKind.SAY, f"PX4 answered {name} with result {result}"))
+            actions.append(Action(ActionKind.WARN, f"PX4 answered {name} with result {result}"))
         return actions
 
     def on_state(self, t: float, state: VehicleState, now: float) -> list:
@@ -424,7 +425,7 @@ class FlightSequence:
             if fence.action == "px4_land":
                 self._abort_to_px4(Mode.LAND, why, now, actions, wait_disarm=True)
                 return
-            actions.append(Action(ActionKind.SAY, f"{why}: landing under control"))
+            actions.append(Action(ActionKind.WARN, f"{why}: landing under control"))
             self.result_code = 1
             self.reason = "geofence"
             self._controlled_landing(actions)
@@ -466,7 +467,7 @@ class FlightSequence:
                 why = f"no autopilot heartbeat for {hb_age:.1f} s"
             if why is not None:
                 if not st.armed:
-                    actions.append(Action(ActionKind.SAY, f"{why}: stopped control (vehicle disarmed)"))
+                    actions.append(Action(ActionKind.WARN, f"{why}: stopped control (vehicle disarmed)"))
                     self.result_code = 1
                     return self._finish(1, why, actions)
                 mode = Mode.HOLD if self.height() > fl.low_altitude else Mode.LAND
@@ -480,28 +481,28 @@ class FlightSequence:
         fl, st = self.cfg.flight, self.status
         if self.phase == Phase.OFFBOARD_REQUESTED:
             if self._attempts >= 3:
-                actions.append(Action(ActionKind.SAY, "PX4 did not switch to OFFBOARD"))
+                actions.append(Action(ActionKind.WARN, "PX4 did not switch to OFFBOARD"))
                 return self._finish(1, "OFFBOARD refused", actions)
             self._command(Command.OFFBOARD, now, actions, first=False)
         elif self.phase == Phase.ARMING:
             if max(now - self._arming_wall, self.t_last - self._arming_t) > fl.arm_timeout:
                 if self._arm_sent:
-                    actions.append(Action(ActionKind.SAY, f"PX4 did not arm within {fl.arm_timeout:g} s"))
+                    actions.append(Action(ActionKind.WARN, f"PX4 did not arm within {fl.arm_timeout:g} s"))
                     return self._finish(1, "arming not confirmed", actions)
                 reason = self._texts[-1][1] if self._texts else "no reason given"
-                actions.append(Action(ActionKind.SAY, f"PX4 was not ready to arm within {fl.arm_timeout:g} s "
+                actions.append(Action(ActionKind.WARN, f"PX4 was not ready to arm within {fl.arm_timeout:g} s "
                                                       f"(system_status {st.system_status}): {reason}"))
                 return self._finish(1, f"not ready to arm: {reason}", actions)
             if self._arm_sent:
                 self._command(Command.ARM, now, actions, first=False)
         elif self.phase == Phase.DISARMING:
             if max(now - self._first_command_wall, self.t_last - self._first_command_t) > fl.disarm_timeout:
-                actions.append(Action(ActionKind.SAY, "PX4 did not disarm; it will disarm itself on the ground"))
+                actions.append(Action(ActionKind.WARN, "PX4 did not disarm; it will disarm itself on the ground"))
                 return self._finish(1, "disarm not confirmed", actions)
             self._command(Command.DISARM, now, actions, first=False)
         elif self.phase == Phase.ABORTING:
             if now > self._abort_deadline:
-                actions.append(Action(ActionKind.SAY, f"PX4 did not confirm {self._abort_mode.name}; exiting"))
+                actions.append(Action(ActionKind.WARN, f"PX4 did not confirm {self._abort_mode.name}; exiting"))
                 return self._finish(1, self.reason, actions)
             if not st.is_mode(self._abort_mode):
                 self._command(_MODE_COMMANDS[self._abort_mode], now, actions, first=False)

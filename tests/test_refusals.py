@@ -7,6 +7,7 @@ The companion runs against a scripted PX4 (tests/px4_peer.py) over UDP loopback.
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -44,6 +45,21 @@ def test_refused_arming_ends_at_once_with_px4s_reason(tmp_path, answer, reason):
     assert f"PX4 refused arming: {reason}" in proc.stdout
     assert len(peer.commands(ARM)) == 1                      # no retries: the attempt ended at the refusal
     assert not [m for m in peer.received if m.get_type() == "SET_ATTITUDE_TARGET" and m.thrust > 0]
+
+
+def test_px4_texts_and_our_lines_go_to_stdout_and_the_log_file(tmp_path):
+    peer = Px4Peer(arm=Answer((DENIED,), "Arming denied: Resolve system health failures first"))
+    proc = fly_against(peer, tmp_path, "--log-file", "--log-level", "debug")
+    assert proc.returncode == 1
+    (tlog,) = (tmp_path / "logs").glob("*.tlog")
+    text = tlog.with_suffix(".log").read_text()
+    assert re.search(r"^\[ *\d+\.\d\d\] PX4: Arming denied: Resolve system health failures first$", proc.stdout, re.M)
+    assert re.search(r" CRITICAL +companion\.px4: PX4: Arming denied: Resolve system health failures first$", text, re.M)
+    assert re.search(r" WARNING +companion: PX4 refused arming: Arming denied", text, re.M)
+    assert re.search(r" DEBUG +companion: command arm \(400\): result 2$", text, re.M)
+    assert "phase: streaming" in text and "phase: streaming" in proc.stdout
+    quiet = fly_against(Px4Peer(arm=Answer((DENIED,), "Arming denied: no")), tmp_path / "w", "--log-level", "warning")
+    assert "phase: streaming" not in quiet.stdout and "PX4 refused arming: Arming denied: no" in quiet.stdout
 
 
 def test_offboard_refused_after_an_accepted_ack_ends_at_once(tmp_path):
