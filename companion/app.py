@@ -124,6 +124,9 @@ class Companion:
     def _run(self) -> int:
         self.say(f"log: {self.log_path}" + (f" and {self.operator.log_file}" if self.operator.log_file else ""),
                  log=False)
+        local = self.link.local_address
+        if local is not None and local[1]:
+            self.say(f"link: {self.opt.connect}, local UDP port {local[1]}", log=False)
         for line in report.settings_lines(self.cfg, self.step.controller, self.opt.config_file):
             self.say(line)
         self.step.warm_up(self.flight)

@@ -69,6 +69,15 @@ class MavLink:
         self.target_component = component
 
     @property
+    def local_address(self) -> tuple[str, int] | None:
+        """(host, port) this end of a UDP link is bound to, if it is one (udpin: port 0 picks a free one)."""
+        sock = getattr(self.conn, "port", None)
+        try:
+            return sock.getsockname() if hasattr(sock, "getsockname") else None
+        except OSError:
+            return None
+
+    @property
     def source(self) -> tuple[int, int]:
         return self.mav.srcSystem, self.mav.srcComponent
 

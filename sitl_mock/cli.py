@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import signal
 import sys
+from pathlib import Path
 
 from companion.config import ConfigError
 from sitl_mock.disturbance import MODELS, Gust
@@ -76,11 +78,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sitl-mock", description="PX4 SITL (SIH quad) stand-in speaking MAVLink, flying the paper's "
                                               "rigid-body dynamics.")
     port = _number(1, 65535, int)
+    local_port = _number(0, 65535, int)
     p.add_argument("--instance", type=_number(0, 99, int), default=0,
                    help="PX4 SITL instance: ports 18570+N, 14580+N -> 14540+N, system id N+1")
-    p.add_argument("--gcs-port", type=port, help="local UDP port of the GCS link (default 18570+N)")
+    p.add_argument("--gcs-port", type=local_port, help="local UDP port of the GCS link (default 18570+N; 0 = any free)")
     p.add_argument("--gcs-remote-port", type=port, default=14550, help="GCS link sends to this port (14550)")
-    p.add_argument("--onboard-port", type=port, help="local UDP port of the onboard link (default 14580+N)")
+    p.add_argument("--onboard-port", type=local_port,
+                   help="local UDP port of the onboard link (default 14580+N; 0 = any free)")
     p.add_argument("--onboard-remote-port", type=port, help="onboard link sends to this port (default 14540+N)")
     p.add_argument("--remote-host", default="127.0.0.1", help="host both links send to until latched")
     p.add_argument("--bind", default="0.0.0.0", help="address the links bind to")
@@ -109,6 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds after boot before arming is allowed (PX4 SITL: about 3)")
     p.add_argument("--duration", type=_number(0.0, 1e9), default=math.inf,
                    help="exit after this many simulated seconds")
+    p.add_argument("--port-file", type=Path, default=None, metavar="PATH",
+                   help='write {"gcs": PORT, "onboard": PORT} (the bound local ports) to PATH once the links are open')
     return p
 
 
@@ -145,6 +151,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sitl-mock: error: cannot open UDP links: {exc}", file=sys.stderr)
         return 1
     signal.signal(signal.SIGTERM, _terminate)
+    if args.port_file is not None:
+        try:
+            tmp = args.port_file.with_name(args.port_file.name + ".tmp")
+            tmp.write_text(json.dumps({link.name: link.local_port for link in server.links}))
+            tmp.replace(args.port_file)
+        except OSError as exc:
+            server.close()
+            print(f"sitl-mock: error: --port-file {args.port_file}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     if not args.quiet:
         g, o = server.links
         mode = "lockstep" if args.lockstep else f"speed {args.speed:g}"

@@ -25,7 +25,7 @@ from pymavlink import mavutil
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tools"))
 
-from fly_mock import free_udp_ports  # noqa: E402,F401  (one home for the port picker)
+from fly_mock import start_mock_process, stop_process  # noqa: E402  (one home for starting the mock)
 from companion.px4 import Mode, split_custom_mode as px4_main_mode  # noqa: E402,F401
 from pymavlink.dialects.v20.common import (MAV_RESULT_ACCEPTED as ACCEPTED, MAV_RESULT_DENIED as DENIED,  # noqa: E402,F401
                                            MAV_RESULT_FAILED as FAILED,
@@ -44,6 +44,7 @@ class Client:
         self.mav = conn.mav
         self.target_system = target_system
         self.latest: dict[str, object] = {}
+        self.texts: list[str] = []              # every STATUSTEXT received
 
     def recv(self, types=None, timeout: float = 5.0, condition=None):
         """Next message of ``types`` (str or list) satisfying ``condition(msg)``, or None on timeout."""
@@ -61,6 +62,8 @@ class Client:
             if kind == "BAD_DATA":
                 continue
             self.latest[kind] = msg
+            if kind == "STATUSTEXT":
+                self.texts.append(msg.text)
             if (types is None or kind in types) and (condition is None or condition(msg)):
                 return msg
 
@@ -75,6 +78,34 @@ class Client:
         ts = self.target_system if target_system is None else target_system
         self.mav.command_long_send(ts, target_component, command, 0, *p)
         return self.recv("COMMAND_ACK", timeout, lambda m: m.command == command)
+
+    def silent_before(self, send_probe, probe_reply: str, is_reply, watch: str) -> list:
+        """Messages of type ``watch`` that arrive before the answer to a probe sent right after a request.
+
+        The mock handles datagrams from one socket in order and answers in order, so a reply to
+        the request would arrive before the probe's: an empty list proves there was none,
+        with no wall-clock wait.
+        """
+        send_probe()
+        seen = []
+        while True:
+            msg = self.recv([probe_reply, watch], 5.0)
+            assert msg is not None, f"no answer to the probe ({probe_reply})"
+            if msg.get_type() == probe_reply and is_reply(msg):
+                return seen
+            if msg.get_type() == watch:
+                seen.append(msg)
+
+    def unanswered_command(self, command: int, *params: float, target_system: int | None = None,
+                           target_component: int = 1) -> list:
+        """COMMAND_LONG, then an unknown command as probe; the acks for ``command`` before the probe's."""
+        p = list(params) + [0.0] * (7 - len(params))
+        ts = self.target_system if target_system is None else target_system
+        self.mav.command_long_send(ts, target_component, command, 0, *p)
+        probe = 31998
+        acks = self.silent_before(lambda: self.mav.command_long_send(self.target_system, 1, probe, 0, *[0.0] * 7),
+                                  "COMMAND_ACK", lambda m: m.command == probe, "COMMAND_ACK")
+        return [a for a in acks if a.command == command]
 
     def set_interval(self, msg_id: int, rate_hz: float):
         return self.command(511, msg_id, 1e6 / rate_hz if rate_hz > 0 else -1)
@@ -95,11 +126,9 @@ class Client:
 
 @dataclass
 class MockHandle:
-    """A running mock: ``onboard_port``/``gcs_port`` are where a client listens (udpin)."""
+    """A running mock on the local ports it bound itself; clients send to them first (udpout)."""
 
     proc: subprocess.Popen
-    onboard_port: int
-    gcs_port: int
     mock_onboard_port: int
     mock_gcs_port: int
     sysid: int
@@ -107,9 +136,12 @@ class MockHandle:
     clients: list = field(default_factory=list)
 
     def connect(self, link: str = "onboard", source_system: int = 1, source_component: int = 191) -> Client:
-        port = self.onboard_port if link == "onboard" else self.gcs_port
-        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=source_system,
+        """A client of ``link``; its first HEARTBEAT makes the mock answer it (PX4's latching)."""
+        port = self.mock_onboard_port if link == "onboard" else self.mock_gcs_port
+        conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=source_system,
                                           source_component=source_component, dialect="common")
+        conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER if link == "onboard"
+                                else mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         client = Client(conn, self.sysid)
         self.clients.append(client)
         return client
@@ -121,27 +153,18 @@ class MockHandle:
         for c in self.clients:
             c.close()
         self.clients.clear()
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc)
         return self.proc.returncode
 
 
 def start_mock(*args: str, instance: int = 0) -> MockHandle:
-    """Start ``python -m sitl_mock`` on free ports with extra CLI ``args``."""
-    gcs_remote, ob_remote, gcs_local, ob_local = free_udp_ports(4)
+    """Start ``python -m sitl_mock`` with extra CLI ``args`` on local ports it picks and reports."""
     fd, log = tempfile.mkstemp(prefix="sitl_mock_", suffix=".log")
-    cmd = [sys.executable, "-m", "sitl_mock", "--instance", str(instance), "--gcs-port", str(gcs_local),
-           "--gcs-remote-port", str(gcs_remote), "--onboard-port", str(ob_local),
-           "--onboard-remote-port", str(ob_remote), *args]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=fd, stderr=subprocess.STDOUT, env=env)
-    os.close(fd)
-    return MockHandle(proc, ob_remote, gcs_remote, ob_local, gcs_local, instance + 1, Path(log))
+    try:
+        proc, ports = start_mock_process(["--instance", str(instance), *args], fd)
+    finally:
+        os.close(fd)
+    return MockHandle(proc, ports["onboard"], ports["gcs"], instance + 1, Path(log))
 
 
 class LockstepPilot:

@@ -100,7 +100,7 @@ def test_failed_connect_leaves_no_log(tmp_path):
 
 def test_dry_run_changes_nothing_on_the_vehicle_and_prints_the_values_in_effect(tmp_path, mock_factory):
     mock = mock_factory("--speed", "2", "--quiet", instance=21)
-    proc = subprocess.run([sys.executable, "-m", "companion.cli", "--connect", f"udpin:127.0.0.1:{mock.onboard_port}",
+    proc = subprocess.run([sys.executable, "-m", "companion.cli", "--connect", f"udpout:127.0.0.1:{mock.mock_onboard_port}",
                            "--dry-run", "--log-dir", str(tmp_path)], cwd=REPO, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -130,7 +130,9 @@ def test_thrust_scale_25_percent_off(tmp_path, companion_toml):
 def test_packet_loss_and_latency(tmp_path):
     nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3"], [], log_dir=tmp_path / "n")
     nominal.load_control(tmp_path / "ncsv")
-    lossy = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.005", "--seed", "3", "--loss", "0.1",
+    # A lost frame or setpoint leaves the mock waiting for its grace; 30 ms is 30 times the companion's
+    # step, so a busy machine does not make it advance without the setpoint of a frame that arrived.
+    lossy = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.03", "--seed", "3", "--loss", "0.1",
                                                   "--latency", "0.01"],
                 ["--latency-compensation", "0.02"], log_dir=tmp_path / "l", connect="udpout")
     assert lossy.returncode == 0, lossy.stdout + lossy.stderr
@@ -200,8 +202,9 @@ def test_telemetry_blackout_stops_control_and_commands_hold(tmp_path):
 
 def test_mode_change_by_second_client_yields(tmp_path):
     def switch(proc, ports):
-        gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{ports['gcs']}", source_system=255,
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{ports['mock_gcs']}", source_system=255,
                                          source_component=190, dialect="common")
+        gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
         assert hb is not None
         gcs.mav.command_long_send(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)       # POSCTL

@@ -20,14 +20,14 @@ REPO = Path(__file__).resolve().parent.parent
 
 class PtyUdpBridge:
     """Bytes from the pty master are parsed into MAVLink frames and sent as datagrams to ``mock_port``;
-    datagrams arriving at ``listen_port`` (where the mock sends) are written to the pty."""
+    the datagrams the mock sends back (it answers the bridge's address) are written to the pty."""
 
-    def __init__(self, listen_port: int, mock_port: int):
+    def __init__(self, mock_port: int):
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         self.device = os.ttyname(self.slave)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", listen_port))
+        self.sock.bind(("127.0.0.1", 0))
         self.mock = ("127.0.0.1", mock_port)
         self.parser = mavlink2.MAVLink(None)
         self.parser.robust_parsing = True
@@ -66,7 +66,7 @@ class PtyUdpBridge:
 
 def test_paper_mission_over_a_serial_link(tmp_path, mock_factory):
     mock = mock_factory("--lockstep", "--quiet", "--lockstep-grace", "0.2", instance=22)
-    with PtyUdpBridge(mock.onboard_port, mock.mock_onboard_port) as bridge:
+    with PtyUdpBridge(mock.mock_onboard_port) as bridge:
         proc = subprocess.run([sys.executable, "-m", "companion.cli", "--connect", bridge.device, "--baud", "921600",
                                "--yes", "--log-dir", str(tmp_path)], cwd=REPO, capture_output=True, text=True,
                               timeout=300)

@@ -10,8 +10,10 @@ companion's output, its exit code, and the RMS/max position error after a start 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import re
 import shlex
-import socket
 import subprocess
 import sys
 import tempfile
@@ -26,17 +28,40 @@ sys.path.insert(0, str(REPO / "tools"))
 sys.path.insert(0, str(REPO))
 
 
-def free_udp_ports(count: int) -> list[int]:
-    """``count`` distinct UDP ports on loopback that were free a moment ago."""
-    socks, ports = [], []
-    for _ in range(count):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
+DISCARD_PORT = 9      # where a mock link sends until a client has spoken to it (nothing listens there)
+
+
+def start_mock_process(args, stdout, onboard_remote: int = DISCARD_PORT, timeout: float = 60.0):
+    """``python -m sitl_mock`` on free local ports it binds itself: (process, {"gcs": port, "onboard": port}).
+
+    No port is picked before the process binds it, so no other process can take it in between.
+    Clients send first (udpout to these ports); the mock then answers them (PX4's latching).
+    """
+    port_file = Path(tempfile.mkstemp(prefix="sitl_mock_ports_", suffix=".json")[1])
+    port_file.unlink()
+    proc = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", "0", "--onboard-port", "0",
+                             "--gcs-remote-port", str(DISCARD_PORT), "--onboard-remote-port", str(onboard_remote),
+                             "--port-file", str(port_file), *args],
+                            cwd=REPO, stdout=stdout, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    deadline = time.monotonic() + timeout
+    while not port_file.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            stop_process(proc)
+            raise RuntimeError(f"sitl_mock did not open its links (exit {proc.returncode})")
+        time.sleep(0.02)
+    ports = json.loads(port_file.read_text())
+    port_file.unlink()
+    return proc, ports
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 @dataclass
@@ -81,27 +106,42 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
         during=None, connect: str = "udpin") -> Flight:
     """Start the mock and the companion, wait for the companion to exit, stop the mock.
 
-    ``during(proc_companion, ports)`` (optional) runs while the companion flies. ``connect``:
-    "udpin" (listen where the mock sends, like PX4 SITL's 14540) or "udpout" (send to the
-    mock's port first; needed with ``--latency`` in lockstep, whose first heartbeat waits for
+    ``during(proc_companion, ports)`` (optional) runs while the companion flies; ``ports`` has the
+    companion's UDP port ("onboard", udpin only), the mock's ("mock_gcs", "mock_onboard") and the
+    mock's output file ("mock_log"). ``connect``: "udpin" (the companion listens on a port it
+    binds, and the mock sends there, like PX4 SITL to 14540) or "udpout" (the companion sends to
+    the mock's port first; needed with ``--latency`` in lockstep, whose first heartbeat waits for
     the clock to start).
     """
-    gcs_remote, ob_remote, gcs_local, ob_local = free_udp_ports(4)
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="companion_logs_"))
     mock_log = tempfile.NamedTemporaryFile(prefix="mock_", suffix=".log", delete=False)
-    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", str(gcs_local),
-                             "--gcs-remote-port", str(gcs_remote), "--onboard-port", str(ob_local),
-                             "--onboard-remote-port", str(ob_remote), *mock_args],
-                            cwd=REPO, stdout=mock_log, stderr=subprocess.STDOUT)
     t0 = time.monotonic()
+    mock = comp = None
+    head = []
     try:
-        comp = subprocess.Popen([sys.executable, "-m", "companion.cli", "--connect",
-                                 f"udpin:127.0.0.1:{ob_remote}" if connect == "udpin" else f"udpout:127.0.0.1:{ob_local}", "--mission", mission, "--yes",
-                                 "--log-dir", str(log_dir), *companion_args],
-                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        if during is not None:
-            during(comp, {"gcs": gcs_remote, "onboard": ob_remote, "mock_gcs": gcs_local,
-                          "mock_onboard": ob_local, "mock_log": Path(mock_log.name)})
+        command = [sys.executable, "-m", "companion.cli", "--mission", mission, "--yes", "--log-dir", str(log_dir),
+                   *companion_args, "--connect"]
+        if connect == "udpin":
+            # The companion binds a free port and says which; the mock then sends there (as PX4 to 14540).
+            comp = subprocess.Popen(command + ["udpin:127.0.0.1:0"], cwd=REPO, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+            companion_port = None
+            for line in comp.stdout:
+                head.append(line)
+                found = re.search(r"local UDP port (\d+)", line)
+                if found:
+                    companion_port = int(found.group(1))
+                    break
+            if companion_port is not None:
+                mock, ports = start_mock_process(mock_args, mock_log, onboard_remote=companion_port)
+        else:
+            mock, ports = start_mock_process(mock_args, mock_log)
+            companion_port = None
+            comp = subprocess.Popen(command + [f"udpout:127.0.0.1:{ports['onboard']}"], cwd=REPO,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        if during is not None and mock is not None:
+            during(comp, {"onboard": companion_port, "mock_gcs": ports["gcs"], "mock_onboard": ports["onboard"],
+                          "mock_log": Path(mock_log.name)})
         try:
             out, err = comp.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -109,17 +149,16 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
             out, err = comp.communicate()
     finally:
         wall = time.monotonic() - t0
-        mock.terminate()
-        try:
-            mock.wait(5)
-        except subprocess.TimeoutExpired:
-            mock.kill()
-            mock.wait()
+        if comp is not None and comp.poll() is None:
+            comp.kill()
+            comp.wait()
+        if mock is not None:
+            stop_process(mock)
         mock_log.close()
     logs = sorted(log_dir.glob("*.tlog"))
     mock_output = Path(mock_log.name).read_text(errors="replace")
     Path(mock_log.name).unlink(missing_ok=True)
-    return Flight(comp.returncode, out, err, mock_output, logs[-1] if logs else None, wall)
+    return Flight(comp.returncode, "".join(head) + out, err, mock_output, logs[-1] if logs else None, wall)
 
 
 def main(argv=None) -> int:
