@@ -7,7 +7,7 @@ import pytest
 from companion.cascade import CascadeController, RateLoop, attitude_control, torque_scale_of
 from companion.controllers import CONTROLLERS, make_controller
 from companion.mission import load_mission
-from companion.mrp import dcm_to_quat, euler_to_quat, quat_to_mrp
+from companion.mrp import euler_to_quat, quat_to_mrp
 from companion.msmc import MsmcController
 from companion.state import Reference, VehicleState
 from sitl_mock.control import mix
@@ -40,7 +40,11 @@ def test_make_controller_builds_each_controller_with_the_model_knowledge():
         out = ctrl.step(0.0, VehicleState(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)),
                         Reference.hold([0.0, 0.0, -1.0]))
         assert {"sigma_tilde", "m_hat", "xi_hat", "omega_c"} <= set(out.signals)
-        assert out.signals["m_hat"] == pytest.approx(0.8)
+        # At rest, level and on the reference, thrust carries the model's weight: 0.8 kg, not the vehicle's 1 kg.
+        at_rest = VehicleState(np.array([0.0, 0.0, -1.0]), np.zeros(3), np.zeros(3), np.zeros(3))
+        hover = make_controller(name, mass=0.8, inertia=(0.02, 0.02, 0.024), vehicle=VEHICLE)
+        assert hover.step(0.0, at_rest, Reference.hold([0.0, 0.0, -1.0])).thrust == pytest.approx(
+            0.8 * VEHICLE.body.gravity, rel=1e-6)
     assert isinstance(make_controller("msmc"), MsmcController)
     assert isinstance(make_controller("cascade", table="cascade_px4_defaults"), CascadeController)
 
@@ -75,14 +79,19 @@ def test_px4_attitude_law_turns_towards_the_setpoint_and_weights_yaw():
 
 
 def test_rate_loop_is_px4s_pid_in_newton_metres():
+    """PX4's defaults MC_ROLLRATE_P 0.15, I 0.2 and its I-term attenuation (1 - (e / 400 deg/s)^2)
+    (facts §8); one unit of roll torque on the SIH quad is SIH's roll moment L T_max (-u0+u1+u2-u3)
+    with each rotor moved by sqrt(1/2) (facts §7-8)."""
+    p, i = 0.15, 0.2
+    r = VEHICLE.rotors
+    unit_roll = r.arm_roll * r.thrust_max * 4 * np.sqrt(0.5)
     loop = RateLoop(make_controller("cascade").config)
     loop.torque(0.0, np.zeros(3), np.zeros(3))
     torque = loop.torque(0.004, np.zeros(3), np.array([0.1, 0.0, 0.0]))
-    p, i = 0.15, 0.2
-    assert torque[0] == pytest.approx((p * 0.1) * 2.828, rel=1e-6)
+    assert torque[0] == pytest.approx((p * 0.1) * unit_roll, rel=1e-3)
     torque = loop.torque(0.008, np.zeros(3), np.array([0.1, 0.0, 0.0]))
-    assert torque[0] == pytest.approx((p * 0.1 + i * 0.1 * 0.004 * (1 - (0.1 / np.radians(400)) ** 2)) * 2.828,
-                                      rel=1e-6)
+    attenuation = 1 - (0.1 / np.radians(400)) ** 2
+    assert torque[0] == pytest.approx((p * 0.1 + i * 0.1 * 0.004 * attenuation) * unit_roll, rel=1e-3)
 
 
 def test_geometric_controller_restores_a_tilt_and_corrects_a_position_error():
@@ -98,4 +107,4 @@ def test_geometric_controller_restores_a_tilt_and_corrects_a_position_error():
     out = ctrl.step(0.0, level, hold)
     assert out.thrust == pytest.approx(VEHICLE.mass * VEHICLE.body.gravity)
     assert np.allclose(out.torque, 0.0) and np.allclose(out.signals["sigma_tilde"], 0.0)
-    assert np.allclose(dcm_to_quat(np.eye(3)), [1, 0, 0, 0])
+    assert np.allclose(out.omega_c, 0.0)

@@ -348,8 +348,18 @@ def test_tilt_beyond_limit_hands_over_to_px4_land():
     assert [a.value for a in acts if a.kind is ActionKind.COMMAND] == ["land"] and not sim.seq.streaming
 
 
-def test_phase_names_are_unique():
-    assert len(set(PHASES)) == len(PHASES)
+def test_a_nominal_flight_logs_increasing_phase_codes():
+    """The log's phase codes (flight.Phase.code) follow the order a flight goes through its phases."""
+    sim = Sim()
+    codes = []
+    sim.step()
+    sim.actions += sim.seq.start(sim.now)
+    while sim.seq.exit_code is None and sim.t < 200.0:
+        sim.step()
+        codes.append(sim.seq.phase.code)
+    visited = [c for i, c in enumerate(codes) if i == 0 or c != codes[i - 1]]
+    assert visited == sorted(visited) and len(visited) >= 7
+    assert [PHASES[c] for c in visited][-1] == "done" and len(set(PHASES)) == len(PHASES)
 
 
 # -- configuration errors ----------------------------------------------------------------------------

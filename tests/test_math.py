@@ -141,4 +141,5 @@ def test_eq_30_needs_a_factor_two():
         alpha = 2 * np.arccos(min(1.0, abs(q[0])))
         n = np.linalg.norm(sigma)
         assert abs(np.sin(alpha / 2)) == pytest.approx(2 * n / (1 + n * n), abs=1e-9)
-        assert abs(np.sin(alpha / 2)) <= 2 * n + 1e-12
+        if n > 1e-3:                                           # the printed (30) is off by that factor two
+            assert abs(np.sin(alpha / 2)) != pytest.approx(n / (1 + n * n), rel=0.1)

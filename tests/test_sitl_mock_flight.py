@@ -8,7 +8,9 @@ from mavlink_helpers import ACCEPTED, HOLD, LAND, OFFBOARD, POSCTL, LockstepPilo
 PERIOD = 0.01
 
 
-def _pilot(mock_factory, *args, instance=5, grace="0.02"):
+def _pilot(mock_factory, *args, instance=5, grace="0.5"):
+    """A lockstep mock whose grace (wall s without a setpoint before it advances anyway) is far longer
+    than the pilot takes to answer a frame, so every period gets its setpoint even on a busy machine."""
     mock = mock_factory("--lockstep", "--quiet", "--lockstep-grace", grace, *args, instance=instance)
     client = mock.connect()
     pilot = LockstepPilot(client, "ODOMETRY", PERIOD)
@@ -46,37 +48,37 @@ def test_thrust_0p6_climbs_as_sih_with_drag(mock_factory):
 
 
 def test_offboard_loss_falls_back_to_position_and_recovers(mock_factory):
-    _, client, pilot = _pilot(mock_factory, "--disturbance", "paper", grace="0.005")
-    send = _arm_offboard(client, pilot, 0.0)
+    _, client, pilot = _pilot(mock_factory, "--disturbance", "paper")
+    _arm_offboard(client, pilot, 0.0)
     hover = lambda: client.rates(thrust=0.58)
     pilot.fly(1.5, hover)
     pilot.fly(0.5, lambda: client.rates(thrust=0.49))
     t_last = pilot.sim_time()
-    texts = []
-    # silent client: the mock advances on its grace timer
-    fallback = client.recv("HEARTBEAT", 60, lambda m: m.custom_mode == POSCTL)
+    # Setpoints that ignore the roll rate are no offboard signal (facts §1) but still pace the lockstep
+    # clock, so the loss happens on simulated time, frame by frame, without a wall-clock grace.
+    no_signal = lambda: client.rates(thrust=0.49, type_mask=128 | 1)
+    fallback = None
+    while fallback is None and pilot.sim_time() < t_last + 5.0:
+        pilot.step(no_signal)
+        hb = client.latest.get("HEARTBEAT")
+        if hb is not None and hb.custom_mode == POSCTL:
+            fallback = hb
     assert fallback is not None
     assert (fallback.base_mode, fallback.system_status) == (209, 5)
-    loss_time = client.recv("ODOMETRY", 5).time_usec * 1e-6 - t_last
-    assert loss_time >= 1.0
-    # after the fallback the vehicle holds altitude: keep listening 3 simulated seconds
+    loss_time = pilot.sim_time() - t_last
+    assert 1.0 <= loss_time <= 1.0 + 1.0 + 2 * PERIOD      # COM_OF_LOSS_T, then the next 1 Hz heartbeat
+    # after the fallback the vehicle holds altitude: 3 more simulated seconds
     zs = []
-    while True:
-        m = client.recv(["ODOMETRY", "STATUSTEXT"], 30)
-        if m.get_type() == "STATUSTEXT":
-            texts.append(m.text)
-            continue
-        zs.append(m.z)
-        if m.time_usec * 1e-6 > t_last + loss_time + 3.0:
-            break
-    assert any("Failsafe activated" in t for t in texts) or "Failsafe activated" in client.latest["STATUSTEXT"].text
+    pilot.fly(3.0, no_signal, on_frame=lambda m: zs.append(m.z))
+    assert any("Failsafe activated" in t for t in client.texts), client.texts
     assert max(zs) < -0.5, "fell to the ground"
     assert abs(zs[-1] - zs[-20]) < 0.1
     assert client.latest["EXTENDED_SYS_STATE"].landed_state == 2
-    pilot.next_frame()
-    pilot.fly(0.3, hover)
-    hb = client.recv("HEARTBEAT", 30, lambda m: m.custom_mode == OFFBOARD)
-    assert hb is not None and hb.base_mode == 129 and hb.system_status == 4
+    t_back = pilot.sim_time()
+    while client.latest["HEARTBEAT"].custom_mode != OFFBOARD and pilot.sim_time() < t_back + 2.5:
+        pilot.step(hover)                                    # the signal is back: the fallback clears
+    hb = client.latest["HEARTBEAT"]
+    assert (hb.custom_mode, hb.base_mode, hb.system_status) == (OFFBOARD, 129, 4)
 
 
 def test_auto_disarm_before_takeoff(mock_factory):

@@ -64,14 +64,19 @@ def test_offboard_accepted_once_streaming_while_armed(mock):
 
 def test_command_addressing_and_unknown(mock):
     c = mock.connect()
-    c.wait_heartbeat()
+    c.wait_heartbeat(timeout=10, condition=lambda m: m.system_status == 3)
     assert c.command(31999, 0).result == UNSUPPORTED
-    assert c.command(400, 1, target_system=9, timeout=0.5) is None
-    assert c.command(400, 1, target_component=5, timeout=0.5) is None
-    assert c.command(400, 1, target_system=0, target_component=0, timeout=0.5) is None
+    assert c.unanswered_command(400, 1, target_system=9) == []
+    assert c.unanswered_command(400, 1, target_component=5) == []
+    assert c.unanswered_command(400, 1, target_system=0, target_component=0) == []
+    assert not c.wait_heartbeat().base_mode & 128            # and none of them armed it
     own = mock.connect("gcs", source_system=4, source_component=1)
     own.wait_heartbeat()
-    assert own.command(31999, 0, timeout=0.5) is None
+    own.mav.command_long_send(4, 1, 31999, 0, *[0.0] * 7)     # from the mock's own ids: ignored
+    own.mav.srcSystem, own.mav.srcComponent = 1, 191
+    acks = own.silent_before(lambda: own.mav.command_long_send(4, 1, 31998, 0, *[0.0] * 7), "COMMAND_ACK",
+                             lambda m: m.command == 31998, "COMMAND_ACK")
+    assert [a.command for a in acks] == []
 
 
 def test_autopilot_version_and_message_intervals(mock):
@@ -79,7 +84,16 @@ def test_autopilot_version_and_message_intervals(mock):
     c.wait_heartbeat()
     c.mav.command_long_send(4, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)
     first = c.recv(["AUTOPILOT_VERSION", "COMMAND_ACK"], 5, lambda m: m.get_type() != "COMMAND_ACK" or m.command == 512)
-    assert first.get_type() == "AUTOPILOT_VERSION" and first.capabilities == 59647
+    assert first.get_type() == "AUTOPILOT_VERSION"
+    # PX4's send_autopilot_capabilities (facts §5), by name; real PX4 reported 59647 (facts §11).
+    px4 = {"MISSION_FLOAT", "MISSION_INT", "PARAM_FLOAT", "COMMAND_INT", "PARAM_ENCODE_BYTEWISE", "FTP",
+           "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "FLIGHT_TERMINATION", "MAVLINK2",
+           "MISSION_FENCE", "MISSION_RALLY"}
+    prefix = "MAV_PROTOCOL_CAPABILITY_"
+    flags = {n[len(prefix):] for n, v in vars(mavlink2).items()
+             if n.startswith(prefix) and n != prefix + "ENUM_END" and first.capabilities & v}
+    assert flags == px4
+    assert first.capabilities == 59647                        # what real PX4 SITL sent
     assert c.recv("COMMAND_ACK", 5, lambda m: m.command == 512).result == ACCEPTED
     assert c.set_interval(0, 10).result == FAILED
     assert c.set_interval(12345, 10).result == FAILED
@@ -121,7 +135,10 @@ def test_parameters_list_read_set(mock):
     c.mav.param_set_send(4, 1, b"COM_OBL_RC_ACT", wire, 6)
     v = c.recv("PARAM_VALUE", 3, lambda m: m.param_id == "COM_OBL_RC_ACT")
     assert struct.unpack("<i", struct.pack("<f", v.param_value))[0] == 4
-    assert _param(c, "NO_SUCH_PARAM", timeout=0.5) is None
+    c.mav.param_request_read_send(4, 1, b"NO_SUCH_PARAM", -1)
+    before = c.silent_before(lambda: c.mav.param_request_read_send(4, 1, b"COM_OF_LOSS_T", -1), "PARAM_VALUE",
+                             lambda m: m.param_id == "COM_OF_LOSS_T", "PARAM_VALUE")
+    assert [m.param_id for m in before] == []
 
 
 def test_timesync_reply_in_boot_nanoseconds(mock):
