@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from companion.config import ConfigError
-from companion.flight import PHASES, FlightSequence, mission_trajectory
+from companion.flight import PHASES, ActionKind, FlightSequence, SetpointKind, mission_trajectory
 from companion.mission import load_mission
 from companion.settings import CompanionConfig, load_settings
 from companion.state import VehicleState
-from companion.system import (AutopilotStatus, CommandSender, Telemetry, TimeSync, decode_px4_mode,
-                              px4_custom_mode)
+from companion.px4 import Mode, custom_mode as px4_custom_mode, mode_name as decode_px4_mode
+from companion.system import AutopilotStatus, CommandSender, Telemetry, TimeSync
 from companion.thrust_model import ThrustModel
 from companion.link import mavlink
 
@@ -64,7 +64,7 @@ def test_status_from_offboard_armed_heartbeat():
     st.on_heartbeat(_heartbeat(129, 393216), 0.0)
     assert st.in_offboard and st.armed and st.mode == "OFFBOARD"
     st.on_heartbeat(_heartbeat(209, 196608), 1.0)
-    assert not st.in_offboard and st.armed and st.is_mode("POSCTL")
+    assert not st.in_offboard and st.armed and st.is_mode(Mode.POSCTL)
 
 
 # -- telemetry validation ------------------------------------------------------------------------
@@ -124,7 +124,7 @@ def test_command_sender_retries_then_gives_up():
 def test_command_sender_matches_ack():
     link = _RecordingLink()
     cs = CommandSender(link)
-    cs.set_mode("OFFBOARD", 0.0)
+    cs.set_mode(Mode.OFFBOARD, 0.0)
     assert link.sent[0][0] == 176 and link.sent[0][1][:3] == (1.0, 6.0, 0.0)
     ack = mavlink.MAVLink_command_ack_message(176, 0, 0, 0, 1, 191)
     assert cs.on_ack(ack).result == 0 and not cs.pending
@@ -154,7 +154,7 @@ class Sim:
 
     def __init__(self, mission="paper_takeoff_hover_land", cfg=None, start=(0.5, 0.5, 0.0)):
         self.cfg = cfg or CompanionConfig()
-        self.status = AutopilotStatus(system=1, component=1, autopilot=12, last_heartbeat=0.0)
+        self.status = AutopilotStatus(system=1, component=1, autopilot=12, system_status=3, last_heartbeat=0.0)
         self.mission = load_mission(mission)
         self.seq = FlightSequence(self.mission, self.cfg, self.status)
         self.t = 10.0
@@ -171,13 +171,13 @@ class Sim:
         self.t += dt
         self.now += dt
         self.status.last_heartbeat = self.now
-        if self.seq.setpoint_kind == "control" and self.follow:
+        if self.seq.setpoint_kind is SetpointKind.CONTROL and self.follow:
             ref = self.seq.reference(self.t)
             self.pos, self.vel = ref.position.copy(), ref.velocity.copy()
         acts = self.seq.on_state(self.t, self.state(), self.now) + self.seq.tick(self.now)
         self.actions += acts
         for a in acts:
-            if a.kind == "command":
+            if a.kind is ActionKind.COMMAND:
                 self.apply(a.value)
         return acts
 
@@ -196,7 +196,7 @@ class Sim:
         self.actions += self.seq.on_heartbeat(self.now)
 
     def events(self):
-        return [a.value for a in self.actions if a.kind == "event"]
+        return [a.value for a in self.actions if a.kind is ActionKind.EVENT]
 
     def run_until_done(self, limit=200.0):
         self.step()
@@ -231,7 +231,7 @@ def test_streams_before_requesting_offboard():
     sim.step()
     sim.seq.start(sim.now)
     t_start = sim.t
-    while not any(a.kind == "command" and a.value == "offboard" for a in sim.actions):
+    while not any(a.kind is ActionKind.COMMAND and a.value == "offboard" for a in sim.actions):
         assert sim.seq.streaming
         sim.step()
     assert sim.t - t_start >= sim.cfg.flight.stream_before - 1e-9
@@ -258,7 +258,7 @@ def test_override_yields_and_exits_1():
     sim.status.main_mode, sim.status.mode = 3, "POSCTL"
     acts = sim.seq.on_heartbeat(sim.now)
     assert sim.seq.exit_code == 1 and not sim.seq.streaming
-    assert not any(a.kind == "command" for a in acts)
+    assert not any(a.kind is ActionKind.COMMAND for a in acts)
 
 
 def test_stale_telemetry_commands_hold_high_and_land_low():
@@ -270,7 +270,7 @@ def test_stale_telemetry_commands_hold_high_and_land_low():
             sim.step()
         acts = sim.seq.tick(sim.now + sim.cfg.telemetry.stale_timeout + 0.01)
         assert not sim.seq.streaming and sim.seq.phase == "aborting"
-        assert [a.value for a in acts if a.kind == "command"] == [expected]
+        assert [a.value for a in acts if a.kind is ActionKind.COMMAND] == [expected]
         sim.apply(expected)
         assert sim.seq.exit_code == 1
 
@@ -299,11 +299,11 @@ def test_first_interrupt_lands_second_commands_px4_land():
         sim.step()
     height = sim.seq.height()
     acts = sim.seq.interrupt(sim.now)
-    assert sim.seq.phase == "landing" and sim.seq.streaming and not any(a.kind == "command" for a in acts)
+    assert sim.seq.phase == "landing" and sim.seq.streaming and not any(a.kind is ActionKind.COMMAND for a in acts)
     sim.step()
     assert sim.seq.reference(sim.t).position[2] == pytest.approx(-height, abs=0.01)
     acts = sim.seq.interrupt(sim.now)
-    assert [a.value for a in acts if a.kind == "command"] == ["land"]
+    assert [a.value for a in acts if a.kind is ActionKind.COMMAND] == ["land"]
     assert sim.seq.exit_code == 1 and not sim.seq.streaming
 
 
@@ -334,7 +334,7 @@ def test_arming_refused_gives_up():
     sim = Sim()
     sim.apply = lambda name: None if name == "arm" else Sim.apply(sim, name)
     assert sim.run_until_done(limit=100.0) == 1
-    assert sim.seq.reason == "arming refused" and not sim.seq.streaming
+    assert sim.seq.reason == "arming not confirmed" and not sim.seq.streaming
 
 
 def test_tilt_beyond_limit_hands_over_to_px4_land():
@@ -345,43 +345,51 @@ def test_tilt_beyond_limit_hands_over_to_px4_land():
         sim.step()
     tilted = VehicleState(sim.pos, sim.vel, np.array([math.tan(math.radians(70) / 4), 0.0, 0.0]), np.zeros(3))
     acts = sim.seq.on_state(sim.t + 0.01, tilted, sim.now)
-    assert [a.value for a in acts if a.kind == "command"] == ["land"] and not sim.seq.streaming
+    assert [a.value for a in acts if a.kind is ActionKind.COMMAND] == ["land"] and not sim.seq.streaming
 
 
-def test_phase_names_are_unique():
-    assert len(set(PHASES)) == len(PHASES)
+def test_a_nominal_flight_logs_increasing_phase_codes():
+    """The log's phase codes (flight.Phase.code) follow the order a flight goes through its phases."""
+    sim = Sim()
+    codes = []
+    sim.step()
+    sim.actions += sim.seq.start(sim.now)
+    while sim.seq.exit_code is None and sim.t < 200.0:
+        sim.step()
+        codes.append(sim.seq.phase.code)
+    visited = [c for i, c in enumerate(codes) if i == 0 or c != codes[i - 1]]
+    assert visited == sorted(visited) and len(visited) >= 7
+    assert [PHASES[c] for c in visited][-1] == "done" and len(set(PHASES)) == len(PHASES)
 
 
 # -- configuration errors ----------------------------------------------------------------------------
-@pytest.mark.parametrize("text,needle", [
-    ("[thrust_model]\nthrust_max = -3.0\n", "thrust_model.thrust_max: must be in [0.1, 10000], got -3.0"),
-    ("[limits]\nthrust_min = 0.9\nthrust_max = 0.5\n", "limits.thrust_min"),
-    ("[geofence]\nmin = [1.0, -5.0, -5.0]\n", "geofence.min/max"),
-    ("[telemetry]\nstale_timeout = 'soon'\n", "telemetry.stale_timeout: expected a number in [0.02, 5]"),
-    ("[flight]\nbogus = 1\n", "flight: unknown key 'bogus'"),
-    ("[msmc]\nk1 = 0.0\n", "msmc.k1: must be in [0.01, 50], got 0.0"),
-    ("[msmc]\nderivative_source = 'guess'\n", "msmc.derivative_source: must be one of 'attitude', 'thrust_vector'"),
-    ("[link]\nlatency_compensation = 'maybe'\n", "link.latency_compensation: must be one of 'auto', 'fixed', 'off'"),
-    ("[link]\nlatency_s = 2.0\n", "link.latency_s: must be in [0, 0.5], got 2.0"),
-    ("[thrust_model\n", "invalid TOML"),
+@pytest.mark.parametrize("replace,msmc,needle", [
+    ((("thrust_max = 20.0 ", "thrust_max = -3.0 "),), "", "thrust_model.thrust_max: must be in [0.1, 10000], got -3.0"),
+    ((("thrust_min = 0.0 ", "thrust_min = 0.9 "), ("thrust_max = 0.95", "thrust_max = 0.5")), "", "limits.thrust_min"),
+    ((("min = [-30.0, -30.0, -30.0]", "min = [1.0, -5.0, -5.0]"),), "", "geofence.min/max"),
+    ((("stale_timeout = 0.3 ", "stale_timeout = 'soon' "),), "", "telemetry.stale_timeout: expected a number in [0.02, 5]"),
+    ((("[flight]\n", "[flight]\nbogus = 1\n"),), "", "flight: unknown key 'bogus'"),
+    ((), "k1 = 0.0\n", "msmc.k1: must be in [0.01, 50], got 0.0"),
+    ((), "derivative_source = 'guess'\n", "msmc.derivative_source: must be one of 'attitude', 'thrust_vector'"),
+    ((('latency_compensation = "auto"', "latency_compensation = 'maybe'"),), "",
+     "link.latency_compensation: must be one of 'auto', 'fixed', 'off'"),
+    ((("latency_s = 0.0 ", "latency_s = 2.0 "),), "", "link.latency_s: must be in [0, 0.5], got 2.0"),
+    ((("[thrust_model]", "[thrust_model"),), "", "invalid TOML"),
 ])
-def test_bad_config_one_line_error(tmp_path, text, needle):
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
+def test_bad_config_one_line_error(companion_toml, replace, msmc, needle):
+    path = companion_toml(msmc=msmc, replace=replace)
     with pytest.raises(ConfigError) as err:
         load_settings(path)
     message = str(err.value)
     assert needle in message and str(path) in message and "\n" not in message
 
 
-def test_msmc_overlay_keeps_controller_defaults(tmp_path):
-    path = tmp_path / "c.toml"
-    path.write_text("[msmc]\nmass_initial = 0.8\n")
-    cfg, gains = load_settings(path)
+def test_msmc_overlay_keeps_controller_defaults(companion_toml):
     from companion.msmc import load_msmc_config
-    assert gains.mass_initial == 0.8 and gains.derivative_source == load_msmc_config().derivative_source
-    from companion.msmc import load_msmc_config
-    assert gains.k3 == load_msmc_config().k3 and gains.k1 == load_msmc_config().k1
+    cfg, gains = load_settings(companion_toml(msmc="mass_initial = 0.8\n"))
+    base = load_msmc_config()
+    assert gains.mass_initial == 0.8 and base.mass_initial != 0.8
+    assert (gains.derivative_source, gains.k1, gains.k3) == (base.derivative_source, base.k1, base.k3)
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -389,7 +397,7 @@ def test_msmc_overlay_keeps_controller_defaults(tmp_path):
     (["--rate", "50"], "--connect"),
     (["--connect", "udp:127.0.0.1:14550", "--sysid", "0"], "--sysid"),
     (["--connect", "udp:127.0.0.1:14550", "--live-udp", "nohost"], "--live-udp"),
-    (["--connect", "udp:127.0.0.1:14550", "--mission", "no_such_mission"], "no such file"),
+    (["--connect", "udp:127.0.0.1:14550", "--mission", "no_such_mission"], "shipped missions are circle, figure8"),
     (["--connect", "udp:127.0.0.1:14550", "--config", "/nonexistent/c.toml"], "no such file"),
 ])
 def test_cli_bad_usage_exit_2_one_line(args, needle):
