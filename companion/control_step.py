@@ -146,7 +146,8 @@ class ControlStep:
         rec = self.record
         rec.set("pos_d", ref.position)
         rec.set("vel_d", ref.velocity)
-        for name in ("sigma_d", "s1", "s2", "s3", "s4", "m_hat", "xi_hat", "omega_d"):
+        rec.set("horizon_ms", horizon * 1e3)
+        for name in ("sigma_d", "s1", "s2", "s3", "s4", "m_hat", "xi_hat", "omega_d", "d_hat", "kv_hat"):
             rec.set(name, sig.get(name, math.nan))
         rec.set("T_d", out.thrust)
         rec.set("yaw_d", ref.yaw)
