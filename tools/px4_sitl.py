@@ -7,8 +7,10 @@
 
 The PX4 build is found through ``PX4_SITL`` (the path of a ``px4-sitl`` script, see
 ``../shared/px4-sitl/README.md``), else ``../shared/px4-sitl/px4-sitl`` beside the checkout.
-Instance N uses PX4's ports: onboard link 14580+N -> 14540+N, GCS link 18570+N -> 14550,
-SIH display 19450+N -> 19410+N, system id N+1. Instances are reserved with a lock file, so
+Instance N uses PX4's ports: onboard link 14580+N -> 14540+N (14549 for every N > 9, PX4's
+px4-rc.mavlink), GCS link 18570+N -> 14550, SIH display 19450+N -> 19410+N, system id N+1.
+PX4 answers a UDP link's first local sender instead of its configured remote port, so clients
+send first (``udpout:``) to PX4's own ports. Instances are reserved with a lock file, so
 concurrent processes never pick the same one.
 """
 
@@ -53,13 +55,16 @@ def missing_reason() -> str:
 
 def instance_ports(instance: int) -> dict[str, int]:
     """PX4's UDP ports of SITL instance ``instance`` (px4-rc.mavlink, SIH display)."""
-    return {"onboard_local": 14580 + instance, "onboard_remote": 14540 + instance,
+    return {"onboard_local": 14580 + instance, "onboard_remote": 14540 + instance if instance <= 9 else 14549,
             "gcs_local": 18570 + instance, "display_local": 19450 + instance,
             "display_remote": 19410 + instance}
 
 
 def _ports_free(instance: int) -> bool:
-    for port in instance_ports(instance).values():
+    ports = instance_ports(instance)
+    if instance > 9:
+        del ports["onboard_remote"]          # shared by every instance above 9
+    for port in ports.values():
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.bind(("0.0.0.0", port))
@@ -107,8 +112,13 @@ class Px4Sitl:
 
     @property
     def connect(self) -> str:
-        """The companion's connection string for PX4's onboard link."""
-        return f"udpin:127.0.0.1:{self.ports['onboard_remote']}"
+        """The companion's connection string for PX4's onboard link (we send first; PX4 answers us)."""
+        return f"udpout:127.0.0.1:{self.ports['onboard_local']}"
+
+    @property
+    def gcs_address(self) -> tuple[str, int]:
+        """Where a ground station sends to reach PX4's GCS link (from any local port)."""
+        return "127.0.0.1", self.ports["gcs_local"]
 
     @property
     def log_text(self) -> str:
@@ -205,6 +215,7 @@ class TruthRecorder:
         self.sock.bind((host, port))
         self.sock.settimeout(0.2)
         self._rows: list[tuple] = []
+        self._listeners: list = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sih-truth-{port}", daemon=True)
 
@@ -214,6 +225,14 @@ class TruthRecorder:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def add_listener(self, callback) -> None:
+        """``callback(wall_time, msg)`` for every HIL_STATE_QUATERNION, in the receiving thread (e.g. a
+        pose bridge that feeds SIH's truth to PX4 as external vision); it must return quickly."""
+        self._listeners.append(callback)
 
     def start(self) -> None:
         self._thread.start()
@@ -237,6 +256,8 @@ class TruthRecorder:
             now = time.time()
             for msg in mav.parse_buffer(data) or ():
                 if msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+                    for callback in self._listeners:
+                        callback(now, msg)
                     self._rows.append((now, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 1e-2,
                                        msg.vy * 1e-2, msg.vz * 1e-2, *msg.attitude_quaternion, msg.rollspeed,
                                        msg.pitchspeed, msg.yawspeed))
