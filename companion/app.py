@@ -33,12 +33,16 @@ from companion.system import (AutopilotStatus, CommandSender, Telemetry, Telemet
 EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
 LATENCY_SAMPLES = 1 << 16
 MAX_AUTO_HORIZON_S = 0.2   # a longer TIMESYNC round trip is not trusted as latency
+GRAVITY = 9.81
 
 
 def build_controller(name: str, gains: MsmcConfig):
     """The controller ``name``; baselines take their model mass and inertia from the MSMC's initial values."""
     if name == "msmc":
         return MsmcController(gains)
+    if name == "px4_position":
+        from companion.px4_position import Px4PositionControl
+        return Px4PositionControl(gains.mass_initial)
     from companion.controllers import make_controller
     return make_controller(name, mass=gains.mass_initial, inertia=gains.inertia_initial,
                            thrust_max=gains.thrust_max)
@@ -72,6 +76,8 @@ class Companion:
         self.gains = gains
         self.mission = mission
         self.controller = build_controller(options.controller, gains)
+        self.position_target = getattr(self.controller, "position_target", False)
+        self.px4_thrust = math.nan
         self.predictor = StatePredictor()
         self.status = AutopilotStatus()
         self.flight = FlightSequence(mission, cfg, self.status)
@@ -144,8 +150,9 @@ class Companion:
         mrp.warm_up()
         ref = self.flight.trajectory.sample(0.0)
         probe = VehicleState(ref.position.copy(), np.zeros(3), np.zeros(3), np.zeros(3))
-        self.controller.step(0.0, probe, ref)
-        self.controller.step(0.01, probe, ref)
+        if not self.position_target:
+            self.controller.step(0.0, probe, ref)
+            self.controller.step(0.01, probe, ref)
         self.controller.reset()
         self.cfg.thrust_model.to_normalised(10.0)
         self.predictor.record(0.0, np.zeros(3), 10.0)
@@ -325,6 +332,9 @@ class Companion:
         elif kind == "EXTENDED_SYS_STATE":
             if from_autopilot:
                 self.status.landed_state = msg.landed_state
+        elif kind == "ATTITUDE_TARGET":
+            if from_autopilot and self.position_target:
+                self.px4_thrust = msg.thrust
         elif kind == "COMMAND_ACK":
             ours = msg.target_system in (0, self.link.source[0]) and msg.target_component in (0, self.link.source[1])
             if from_autopilot and ours:
@@ -417,7 +427,23 @@ class Companion:
         rec = self.record
         rec[:] = math.nan
         omega_c = self.omega_c
-        if kind == "control":
+        if kind == "control" and self.position_target:
+            ref = fl.reference(t)
+            if not self.controller.due(t):
+                return
+            self.link.send_position_target(int(t * 1000), ref.position, ref.velocity, ref.acceleration, ref.yaw,
+                                           ref.yaw_rate)
+            self.last_thrust = (self.px4_thrust if math.isfinite(self.px4_thrust)
+                                else self.cfg.thrust_model.to_normalised(self.model_mass() * GRAVITY))
+            thrust = math.nan
+            omega_c[:] = math.nan
+            err = state.position - ref.position
+            self.last_error = float(np.sqrt(err @ err))
+            self.stats.add(fl.phase, self.last_error)
+            rec[CONTROL_INDEX["pos_d"]] = ref.position
+            rec[CONTROL_INDEX["vel_d"]] = ref.velocity
+            rec[CONTROL_INDEX["yaw_d"]] = ref.yaw
+        elif kind == "control":
             ref = fl.reference(t)
             horizon = self.latency_horizon()
             t_effect = t + horizon
@@ -451,7 +477,10 @@ class Companion:
         else:
             omega_c[:] = 0.0
             thrust = self.last_thrust * fl.cut_fraction(t) if kind == "cut" else 0.0
-        self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]), float(omega_c[2]), thrust)
+        fl.thrust = thrust if math.isfinite(thrust) else self.last_thrust
+        if math.isfinite(thrust):
+            self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]), float(omega_c[2]),
+                                      thrust)
         latency = time.perf_counter() - arrival
         self.latencies[self.steps % LATENCY_SAMPLES] = latency
         self.steps += 1

@@ -78,8 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--yes", action="store_true", help="skip the confirmation prompt")
     p.add_argument("--live-udp", type=_host_port, default=None, metavar="HOST:PORT",
                    help="stream control signals as JSON datagrams (PlotJuggler UDP server, port 9870)")
-    p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"),
-                   help="flight controller (default msmc, the paper's; the others are baselines)")
+    p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric", "px4_position"),
+                   help="flight controller (default msmc, the paper's; cascade and geometric are baselines; "
+                        "px4_position hands the reference to PX4's own position control)")
     p.add_argument("--latency-compensation", type=_latency, default=None, metavar="auto|off|SECONDS",
                    help="predict the state over the link latency (default: [link] of the config)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")

@@ -23,6 +23,7 @@ mavlink = mavutil.mavlink
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 MAV_COMP_ID_AUTOPILOT1 = 1
 ATTITUDE_IGNORE = 128
+POSITION_TARGET_USE_ALL = 0      # type_mask: position, velocity, acceleration, yaw and yaw rate all used
 IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
 
 TlogHook = Callable[[int, bytes], None]
@@ -130,6 +131,16 @@ class MavLink:
         self.mav.set_attitude_target_send(time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component,
                                           ATTITUDE_IGNORE, IDENTITY_QUATERNION, roll_rate, pitch_rate,
                                           yaw_rate, thrust)
+
+    def send_position_target(self, time_boot_ms: int, position, velocity, acceleration, yaw: float,
+                             yaw_rate: float) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, type_mask 0: position [m], velocity [m/s] and
+        acceleration [m/s^2] in NED, yaw [rad] and yaw rate [rad/s]; PX4's own position control flies it."""
+        self.mav.set_position_target_local_ned_send(
+            time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
+            POSITION_TARGET_USE_ALL, float(position[0]), float(position[1]), float(position[2]),
+            float(velocity[0]), float(velocity[1]), float(velocity[2]), float(acceleration[0]),
+            float(acceleration[1]), float(acceleration[2]), float(yaw), float(yaw_rate))
 
     def send_command_long(self, command: int, params: tuple, confirmation: int = 0) -> None:
         """COMMAND_LONG to the autopilot; ``params`` are up to seven floats."""
