@@ -23,7 +23,7 @@ from companion.mrp import mrp_to_dcm
 from companion.settings import CompanionConfig
 from companion.state import Reference, VehicleState
 from companion.system import LANDED_STATE_ON_GROUND, AutopilotStatus
-from companion.trajectory import Hold, Line, Trajectory
+from companion.trajectory import Crawl, Line, Trajectory
 
 PHASES = ("waiting", "ready", "streaming", "offboard_requested", "arming", "takeoff", "mission", "landing",
           "landed", "disarming", "aborting", "done")
@@ -31,7 +31,9 @@ PHASE_CODES = {name: i for i, name in enumerate(PHASES)}
 FLYING = ("takeoff", "mission", "landing")
 ARMED_PHASES = FLYING + ("landed", "disarming")
 STREAMING_PHASES = ("streaming", "offboard_requested", "arming") + ARMED_PHASES
-SETTLE_ON_GROUND = 2.0
+CRAWL_RAMP_S = 0.5          # s to reach the crawl speed from rest
+MAX_FALSE_CONTACTS = 2      # resumed descents before the landing is handed to PX4
+DOWN = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -43,24 +45,43 @@ class Action:
     value: object
 
 
-def landing_segments(start, ground_z: float, yaw: float, speed: float) -> list:
-    """Rest-to-rest descent from ``start`` to ``ground_z`` peaking at ``speed`` [m/s], then a settle."""
+def landing_segments(start, ground_z: float, yaw: float, flight, duration: float | None = None) -> list:
+    """The final descent from ``start`` (at rest; NED m) towards the estimated ground ``ground_z``.
+
+    As PX4's own Land: rest to rest down to ``flight.land_crawl_height`` above the ground (in
+    ``duration`` s, but peaking at ``flight.land_speed`` at most: PX4's MPC_LAND_SPEED), then a crawl
+    at ``flight.land_crawl_speed`` (PX4: MPC_LAND_CRWL below MPC_LAND_ALT3) that goes on through the
+    estimated ground, at most ``flight.land_crawl_depth`` below it. A GPS-grade estimate puts the real
+    ground up to ~0.8 m above or below the estimated one, so touch-down is decided on contact, never on
+    height.
+    """
     start = np.asarray(start, dtype=float)
-    bottom = np.array([start[0], start[1], ground_z])
-    height = max(ground_z - start[2], 0.0)
-    duration = max(1.875 * height / speed, 2.0)
-    return [Line(start, bottom, duration, yaw, None, 5, phase="landing"),
-            Hold(bottom, SETTLE_ON_GROUND, yaw, phase="landed")]
+    top = ground_z - flight.land_crawl_height
+    segments = []
+    crawl_start = start.copy()
+    if start[2] < top:
+        crawl_start[2] = top
+        fastest = 1.875 * (top - start[2]) / flight.land_speed
+        segments.append(Line(start, crawl_start, max(duration or 0.0, fastest, 1.0), yaw, None, 5, phase="landing"))
+    speed = flight.land_crawl_speed
+    depth = max(ground_z + flight.land_crawl_depth - crawl_start[2], 0.0)
+    crawl_time = CRAWL_RAMP_S + max(depth - 0.5 * speed * CRAWL_RAMP_S, 0.0) / speed
+    segments.append(Crawl(crawl_start, DOWN, speed, crawl_time, CRAWL_RAMP_S, yaw, phase="landing"))
+    return segments
 
 
-def mission_trajectory(mission: Mission, land_speed: float) -> Trajectory:
-    """The mission's trajectory, with a landing appended if it does not end on the ground."""
-    if mission.ends_on_ground():
-        return mission.trajectory
+def mission_trajectory(mission: Mission, flight) -> Trajectory:
+    """The mission's trajectory with its final descent replaced by ``landing_segments`` (the mission's
+    land duration kept for the part above the crawl height), or with one appended."""
     traj = mission.trajectory
+    segments = list(traj.segments)
+    if mission.ends_on_ground():
+        i = max(k for k, seg in enumerate(segments) if seg.phase == "landing")
+        begin = traj.sample(float(traj.starts[i]))
+        return Trajectory(segments[:i] + landing_segments(begin.position, mission.ground_height, begin.yaw, flight,
+                                                          segments[i].duration))
     end = traj.sample(traj.duration)
-    return Trajectory(list(traj.segments) + landing_segments(end.position, mission.ground_height, end.yaw,
-                                                             land_speed))
+    return Trajectory(segments + landing_segments(end.position, mission.ground_height, end.yaw, flight))
 
 
 class FlightSequence:
@@ -75,7 +96,7 @@ class FlightSequence:
         self.exit_code: int | None = None
         self.result_code = 0
         self.reason = ""
-        self.trajectory = mission_trajectory(mission, cfg.flight.land_speed)
+        self.trajectory = mission_trajectory(mission, cfg.flight)
         self.home: np.ndarray | None = None
         self.ground_z = 0.0
         self.t0: float | None = None
@@ -94,6 +115,12 @@ class FlightSequence:
         self._abort_mode: str | None = None
         self._abort_wait_disarm = False
         self._abort_deadline = math.inf
+        self._contact_since: float | None = None
+        self._crawl_thrust = math.nan
+        self._thrust_avg = math.nan
+        self._last_crawl_t = math.nan
+        self.false_contacts = 0
+        self.thrust = math.nan          # normalised thrust commanded last (set by the control loop)
 
     # -- helpers ---------------------------------------------------------------------------
     def _set_phase(self, phase: str, actions: list, event: str | None = None) -> None:
@@ -189,9 +216,10 @@ class FlightSequence:
 
     def _controlled_landing(self, actions: list) -> None:
         yaw = self.last_reference.yaw if self.last_reference is not None else 0.0
-        self.trajectory = Trajectory(landing_segments(self.state.position, self.ground_z, yaw,
-                                                      self.cfg.flight.land_speed))
+        self.trajectory = Trajectory(landing_segments(self.state.position, self.ground_z, yaw, self.cfg.flight))
         self.t0 = self.t_last
+        self._contact_since = None
+        self._crawl_thrust = self._thrust_avg = self._last_crawl_t = math.nan
         if self.phase != "landing":
             self._set_phase("landing", actions, "landing")
 
@@ -282,6 +310,9 @@ class FlightSequence:
             if t - self._command_t >= self.cfg.flight.mode_timeout:
                 self._retry(now, actions)
         elif self.phase == "landed":
+            if state.velocity[2] > self.cfg.flight.fall_speed and self.status.landed_state != LANDED_STATE_ON_GROUND:
+                self._false_contact(state, now, actions)
+                return actions
             since = t - self._phase_start_t
             ground_known = self.status.landed_state == LANDED_STATE_ON_GROUND or self.status.landed_state == 0
             if since >= self.cfg.flight.thrust_cut and (ground_known or since >= self.cfg.flight.thrust_cut + 3.0):
@@ -312,13 +343,57 @@ class FlightSequence:
         ref_phase = self.trajectory.phase_at(tm)
         if ref_phase in FLYING and ref_phase != self.phase:
             self._set_phase(ref_phase, actions, ref_phase)
-        if self.phase == "landing" and (ref_phase == "landed" or tm >= self.trajectory.duration):
-            speed = float(np.sqrt(state.velocity @ state.velocity))
-            on_ground = (self.height() <= cfg.flight.touchdown_height and speed <= cfg.flight.touchdown_speed)
-            if on_ground or self.status.landed_state == LANDED_STATE_ON_GROUND:
+        if self.phase == "landing":
+            if self._touched_down(t, state):
                 self._set_phase("landed", actions, "landed")
             elif tm > self.trajectory.duration + 10.0:
                 self._abort_to_px4("LAND", "touch-down not detected", now, actions, wait_disarm=True)
+
+    def _touched_down(self, t: float, state: VehicleState) -> bool:
+        """Touch-down: PX4's land detector says ON_GROUND, or PX4's ground-contact test done here: the
+        vehicle no longer follows the crawl (the crawling reference is ``touchdown_lag`` below the estimate)
+        although the thrust has dropped to ``touchdown_thrust`` of what the crawl needed, for
+        ``touchdown_time`` s. Not the estimated vertical speed: a GPS-grade EKF's vz can be 0.3 m/s off
+        near the ground, which also lets a vehicle hover while its estimate sinks; the thrust tells the
+        two apart (the ground carries the weight)."""
+        fl = self.cfg.flight
+        if self.status.landed_state == LANDED_STATE_ON_GROUND:
+            return True
+        ref = self.trajectory.sample(self.mission_time(t))
+        if ref.position[2] < self.ground_z - fl.land_crawl_height - 1e-6:    # not crawling yet
+            self._crawl_thrust = self._thrust_avg = math.nan
+            self._contact_since = None
+            return False
+        lag = ref.position[2] - state.position[2]
+        thrust = self.thrust
+        if math.isfinite(thrust):
+            dt = max(t - self._last_crawl_t, 0.0) if math.isfinite(self._last_crawl_t) else 0.0
+            a = min(dt / max(fl.touchdown_time, 1e-3), 1.0)
+            self._thrust_avg = thrust if not math.isfinite(self._thrust_avg) else self._thrust_avg + a * (
+                thrust - self._thrust_avg)
+            if lag < 0.5 * fl.touchdown_lag:                    # following the crawl: what it needs
+                self._crawl_thrust = self._thrust_avg
+        self._last_crawl_t = t
+        unloaded = (not math.isfinite(self._crawl_thrust) or not math.isfinite(self._thrust_avg)
+                    or self._thrust_avg <= fl.touchdown_thrust * self._crawl_thrust)
+        if lag >= fl.touchdown_lag and unloaded:
+            if self._contact_since is None:
+                self._contact_since = t
+            return t - self._contact_since >= fl.touchdown_time
+        self._contact_since = None
+        return False
+
+    def _false_contact(self, state: VehicleState, now: float, actions: list) -> None:
+        """The vehicle falls during the thrust cut: it was not on the ground. Resume the crawl from here."""
+        self.false_contacts += 1
+        speed = float(state.velocity[2])
+        if self.false_contacts > MAX_FALSE_CONTACTS:
+            self._abort_to_px4("LAND", f"touch-down not confirmed {self.false_contacts} times", now, actions,
+                               wait_disarm=True)
+            return
+        actions.append(Action("say", f"falling at {speed:.2f} m/s during the thrust cut: not on the ground, "
+                                     "resuming the final descent"))
+        self._controlled_landing(actions)
 
     def tick(self, now: float) -> list:
         """Wall-clock supervision: stale telemetry, lost heartbeat, command timeouts."""

@@ -90,13 +90,32 @@ class Flight:
     stream_before: float = param(1.0, 0.0, 10.0, doc="setpoints streamed before OFFBOARD, s of autopilot time")
     mode_timeout: float = param(1.5, 0.2, 30.0, doc="wait for the heartbeat to show a requested mode, s")
     arm_timeout: float = param(15.0, 0.5, 120.0, doc="keep trying to arm this long, s")
-    land_speed: float = param(0.8, 0.1, 5.0, doc="descent speed of appended and emergency landings, m/s")
+    land_speed: float = param(0.7, 0.1, 5.0, doc="peak descent speed of every landing down to the crawl "
+                                                 "height (PX4 MPC_LAND_SPEED), m/s")
+    land_crawl_height: float = param(1.0, 0.1, 20.0, doc="height above the estimated ground where the descent "
+                                                        "slows to the crawl (PX4 MPC_LAND_ALT3); above the "
+                                                        "estimate's height error, m")
+    land_crawl_speed: float = param(0.2, 0.05, 1.0, doc="speed of the final crawl to the ground (PX4 "
+                                                       "MPC_LAND_CRWL), m/s")
+    land_crawl_depth: float = param(1.0, 0.0, 20.0, doc="how far below the estimated ground the crawl goes "
+                                                       "before touch-down counts as missing, m")
     low_altitude: float = param(1.0, 0.0, 100.0, doc="below this height a stale link commands Land, not Hold, m")
-    touchdown_height: float = param(0.15, 0.01, 2.0, doc="height above the take-off point counted as on the ground, m")
-    touchdown_speed: float = param(0.3, 0.01, 5.0, doc="speed below which the vehicle counts as at rest, m/s")
+    touchdown_lag: float = param(0.2, 0.01, 2.0, doc="how far the crawling reference must get below the "
+                                                    "vehicle's estimate to count as ground contact, m")
+    touchdown_thrust: float = param(0.8, 0.1, 1.0, doc="share of the crawl's thrust below which the lagging "
+                                                      "vehicle counts as carried by the ground")
+    touchdown_time: float = param(0.33, 0.0, 5.0, doc="how long lag and low thrust must hold (PX4: "
+                                                     "LNDMC_TRIG_TIME / 3), s of autopilot time")
+    fall_speed: float = param(0.6, 0.05, 10.0, doc="estimated downward speed during the thrust cut that means "
+                                                  "the vehicle was not on the ground, m/s")
     thrust_cut: float = param(0.5, 0.0, 5.0, doc="thrust ramp-down after touch-down, s of autopilot time")
     disarm_timeout: float = param(5.0, 0.5, 60.0, doc="wait for the heartbeat to show disarmed, s")
     abort_timeout: float = param(60.0, 1.0, 600.0, doc="wait for a PX4 landing after an abort, s")
+
+    def validate(self, where: str) -> None:
+        if self.fall_speed <= self.land_crawl_speed:
+            raise ConfigError(f"{where}.fall_speed: must be above land_crawl_speed={self.land_crawl_speed:g} "
+                              f"(a falling vehicle must differ from a crawling one), got {self.fall_speed:g}")
 
 
 @dataclass(frozen=True)

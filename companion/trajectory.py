@@ -115,6 +115,34 @@ class Line(Segment):
 
 
 @dataclass
+class Crawl(Segment):
+    """From rest at ``start``, speed up smoothly (minimum jerk over ``ramp`` s) to ``speed`` [m/s] along
+    the unit vector ``direction``, then go on at that speed until ``duration`` (a final descent)."""
+
+    start: np.ndarray
+    direction: np.ndarray
+    speed: float
+    duration: float
+    ramp: float = 0.5
+    yaw: float = 0.0
+    phase: str = "landing"
+
+    def evaluate(self, t):
+        r = self.ramp
+        s = _smoothstep(t / r, 1.0 / r)                   # speed profile / speed and its derivatives
+        x = np.clip(t / r, 0.0, 1.0)
+        dist = self.speed * (r * (2.5 * x**4 - 3.0 * x**5 + x**6) + np.maximum(t - r, 0.0))
+        u = np.asarray(self.direction, float)
+        p = np.empty((DERIVS, 3, t.size))
+        p[0] = np.asarray(self.start, float)[:, None] + u[:, None] * dist[None, :]
+        p[1:] = self.speed * s[:4, None, :] * u[None, :, None]
+        p[1, :, t >= r] = self.speed * u
+        y = np.zeros((3, t.size))
+        y[0] = self.yaw
+        return p, y
+
+
+@dataclass
 class PeriodicCurve(Segment):
     """A closed curve flown with a phase that ramps up and down smoothly.
 

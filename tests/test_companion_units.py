@@ -150,7 +150,9 @@ def test_message_intervals_queue_behind_each_other():
 
 # -- flight state machine --------------------------------------------------------------------------
 class Sim:
-    """Drives FlightSequence with a point-mass vehicle that follows the reference exactly."""
+    """Drives FlightSequence with a point-mass vehicle that follows the reference exactly down to the
+    ground at NED z ``ground`` (in the estimate's frame: a biased estimate moves it), and a land
+    detector that says ON_GROUND once the thrust has been cut on the ground."""
 
     def __init__(self, mission="paper_takeoff_hover_land", cfg=None, start=(0.5, 0.5, 0.0)):
         self.cfg = cfg or CompanionConfig()
@@ -163,6 +165,10 @@ class Sim:
         self.vel = np.zeros(3)
         self.actions = []
         self.follow = True
+        self.ground = self.pos[2]
+        self.hover_thrust = 0.5
+        self.contact_speed = None         # vehicle's downward speed when it first met the ground after flying
+        self.cut_since = None
 
     def state(self):
         return VehicleState(self.pos.copy(), self.vel.copy(), np.zeros(3), np.zeros(3))
@@ -174,6 +180,19 @@ class Sim:
         if self.seq.setpoint_kind == "control" and self.follow:
             ref = self.seq.reference(self.t)
             self.pos, self.vel = ref.position.copy(), ref.velocity.copy()
+            self.seq.thrust = self.hover_thrust
+            if self.pos[2] >= self.ground:
+                if self.contact_speed is None and self.seq.phase == "landing":
+                    self.contact_speed = float(self.vel[2])
+                # The ground carries the weight; a controller pressed down by the lag lowers its thrust.
+                self.seq.thrust = max(self.hover_thrust - 2.0 * (self.pos[2] - self.ground), 0.0)
+                self.pos[2], self.vel[2] = self.ground, min(self.vel[2], 0.0)
+        if self.seq.phase == "takeoff" and self.pos[2] < self.ground - 0.05:
+            self.status.landed_state = 2               # PX4: "Takeoff detected"
+        if self.seq.phase == "landed" and self.pos[2] >= self.ground:
+            self.cut_since = self.t if self.cut_since is None else self.cut_since
+            if self.t - self.cut_since >= self.cfg.flight.thrust_cut + 0.7:
+                self.status.landed_state = 1
         acts = self.seq.on_state(self.t, self.state(), self.now) + self.seq.tick(self.now)
         self.actions += acts
         for a in acts:
@@ -242,11 +261,122 @@ def test_mission_without_landing_gets_one(tmp_path):
     path.write_text('name = "hover"\n[[segments]]\ntype = "takeoff"\nheight = 3.0\nduration = 4.0\n'
                     '[[segments]]\ntype = "hover"\nduration = 2.0\n')
     mission = load_mission(path)
-    traj = mission_trajectory(mission, 1.0)
-    assert traj.phase_at(traj.duration - 1.0) == "landed"
-    assert traj.sample(traj.duration).position[2] == pytest.approx(0.0)
+    flight = CompanionConfig().flight
+    traj = mission_trajectory(mission, flight)
+    assert traj.phase_at(traj.duration - 1.0) == "landing"
+    assert traj.sample(traj.duration).position[2] == pytest.approx(flight.land_crawl_depth)
     sim = Sim(mission=str(path), start=(0.0, 0.0, 0.0))
     assert sim.run_until_done() == 0
+
+
+# -- landing ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("mission", ["paper_takeoff_hover_land", "circle", "figure8", "paper_stabilize"])
+def test_final_descent_crawls_through_the_estimated_ground(mission):
+    """Below the crawl height the reference descends at the crawl speed, and goes on below the ground."""
+    flight = CompanionConfig().flight
+    m = load_mission(mission)
+    traj = mission_trajectory(m, flight)
+    t = np.linspace(0.0, traj.duration, 20001)
+    pos, _ = traj.sample_many(t)
+    z, vz = pos[:, 0, 2], pos[:, 1, 2]
+    low = (z > m.ground_height - flight.land_crawl_height + 1e-6) & (t > 1.0)   # below the crawl height, landing
+    assert low.any() and np.max(vz[low]) <= flight.land_crawl_speed + 1e-9
+    assert z[-1] == pytest.approx(m.ground_height + flight.land_crawl_depth)
+    assert traj.phase_at(traj.duration) == "landing"
+
+
+@pytest.mark.parametrize("ground_bias", [0.0, 0.6, -0.6])
+def test_touchdown_on_contact_wherever_the_ground_is(ground_bias):
+    """The real ground 0.6 m below or above the estimated one (a GPS-grade EKF): the vehicle meets it at
+    the crawl speed, touch-down is declared on contact, thrust is cut, and the flight ends disarmed."""
+    sim = Sim()
+    sim.step()
+    sim.actions += sim.seq.start(sim.now)
+    while sim.seq.phase != "mission":
+        sim.step()
+    sim.ground += ground_bias                      # the estimate drifts in flight
+    while sim.seq.phase != "landed" and sim.seq.exit_code is None:
+        sim.step()
+    assert sim.seq.phase == "landed"
+    assert sim.contact_speed is not None and sim.contact_speed <= sim.cfg.flight.land_crawl_speed + 1e-9
+    assert sim.pos[2] == pytest.approx(sim.ground)
+    assert sim.run_until_done() == 0 and not sim.status.armed
+    assert sim.events()[-2:] == ["landed", "disarmed"]
+
+
+def test_px4_land_detector_ends_the_descent():
+    sim = Sim()
+    sim.step()
+    sim.actions += sim.seq.start(sim.now)
+    while sim.seq.phase != "landing":
+        sim.step()
+    sim.step()
+    assert sim.seq.phase == "landing"
+    sim.status.landed_state = 1                   # PX4: ON_GROUND
+    sim.step()
+    assert sim.seq.phase == "landed"
+
+
+def _hover_in_the_crawl(sim, height=0.8):
+    """Fly to the crawl, then stop following: the vehicle hovers at ``height`` by the estimate."""
+    sim.step()
+    sim.actions += sim.seq.start(sim.now)
+    while sim.seq.phase != "landing" or sim.seq.height() > height:
+        sim.step()
+    sim.follow = False
+    sim.vel[:] = 0.0
+
+
+def test_hovering_vehicle_with_a_sinking_reference_is_not_landed():
+    """A GPS-grade EKF can read 0.3 m/s of descent while the vehicle hovers: the reference runs away below
+    it, but at hover thrust the ground does not carry it, so no touch-down is declared."""
+    sim = Sim()
+    _hover_in_the_crawl(sim)
+    sim.seq.thrust = sim.hover_thrust
+    t_end = sim.t + 5.0
+    while sim.t < t_end:
+        sim.step()
+    assert sim.seq.phase == "landing" and "landed" not in sim.events()
+
+
+def test_false_contact_in_the_air_resumes_then_hands_over_to_px4_land():
+    """Stopped in the air above the crawling reference with low thrust: touch-down is declared, but the
+    vehicle falls during the thrust cut; the descent resumes, and after repeated false contacts PX4 Land
+    takes over."""
+    sim = Sim()
+    _hover_in_the_crawl(sim)
+    sim.seq.thrust = 0.3 * sim.hover_thrust
+    while sim.seq.phase == "landing":
+        sim.step()
+    assert sim.seq.phase == "landed"
+    sim.vel[2] = 1.0                                # falling: there was no ground
+    sim.step()
+    assert sim.seq.phase == "landing" and sim.seq.streaming
+    assert any(a.kind == "say" and "not on the ground" in a.value for a in sim.actions)
+    for _ in range(2):
+        sim.vel[2] = 0.0
+        sim.seq.thrust = sim.hover_thrust           # following the new crawl ...
+        for _ in range(10):
+            sim.step()
+        sim.seq.thrust = 0.3 * sim.hover_thrust     # ... then held up again
+        while sim.seq.phase == "landing":
+            sim.step()
+        sim.vel[2] = 1.0
+        sim.step()
+    assert sim.seq.phase == "aborting" and [a.value for a in sim.actions if a.kind == "command"][-1] == "land"
+
+
+def test_touchdown_missing_hands_over_to_px4_land():
+    sim = Sim()
+    sim.step()
+    sim.actions += sim.seq.start(sim.now)
+    while sim.seq.phase != "mission":
+        sim.step()
+    sim.ground += 3.0                              # the ground is far below where the crawl ends
+    while sim.seq.phase != "aborting" and sim.seq.exit_code is None:
+        sim.step()
+    assert sim.seq.phase == "aborting" and sim.seq.reason == "touch-down not detected"
+    assert sim.status.mode == "AUTO.LAND"
 
 
 def test_override_yields_and_exits_1():
@@ -357,6 +487,7 @@ def test_phase_names_are_unique():
     ("[thrust_model]\nthrust_max = -3.0\n", "thrust_model.thrust_max: must be in [0.1, 10000], got -3.0"),
     ("[limits]\nthrust_min = 0.9\nthrust_max = 0.5\n", "limits.thrust_min"),
     ("[geofence]\nmin = [1.0, -5.0, -5.0]\n", "geofence.min/max"),
+    ("[flight]\nfall_speed = 0.1\n", "flight.fall_speed: must be above land_crawl_speed=0.2"),
     ("[telemetry]\nstale_timeout = 'soon'\n", "telemetry.stale_timeout: expected a number in [0.02, 5]"),
     ("[flight]\nbogus = 1\n", "flight: unknown key 'bogus'"),
     ("[msmc]\nk1 = 0.0\n", "msmc.k1: must be in [0.01, 50], got 0.0"),
