@@ -1,0 +1,261 @@
+"""End to end against real PX4 SITL (SIH): the companion flies fresh PX4 instances over MAVLink.
+
+Every flight boots its own PX4 through ``tools/px4_sitl.start_px4`` (own instance, always stopped)
+and records SIH's ground truth beside the companion's log. PX4 runs in real time, so the module's
+flights fly concurrently (``tools/px4_flight.fly_many``) in one module-scoped fixture, and each test
+asserts on one result. Without a PX4 build every test skips with ``px4_sitl.missing_reason()``.
+
+Bounds, from physics and the issue's goals (docs/results.md, "Real PX4"), never from a run:
+- touch-down at <= 0.5 m/s by truth (the issue's goal), on the ground and disarmed at the end;
+- the MSMC: estimate-vs-reference RMS <= 0.5 x PX4's own position control on the same mission, and
+  roll/pitch rate RMS (by estimate and by truth) <= PX4's own position control's, both the issue's
+  goals; a rate RMS from a ~20 s window of samples correlated over ~0.1 s has ~5 % scatter, so
+  the ranking allows 3 sigma (RATE_SCATTER);
+- no spectral peak that stands out: the roll + pitch rate PSD at its peak <= 10 x its octave
+  background (a line; a closed loop's smooth response gives 1-3);
+- truth and estimate share one clock: on the moving missions, the wall-clock shift that best matches
+  them is within CLOCK_MATCH_S (both are stamped on receipt on one machine; a misalignment would be
+  hundreds of ms), and after the arming alignment they stay within GPS_GRADE_M (the README's
+  20-40 cm of a GPS-grade EKF, with room for its drift over a minute of flight);
+- faults: the exit codes and PX4 reactions the issue names (override: no setpoint after PX4 shows
+  Position; companion killed: PX4's offboard-loss failsafe to Position no earlier than
+  COM_OF_LOSS_T after the last setpoint, a log that pymavlink and log2csv read; Ctrl-C: a
+  controlled landing, exit 1, disarmed on the ground).
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "tools"))
+
+import px4_sitl  # noqa: E402
+from flight_metrics import (FlightLog, arm_offset, estimate_lag, flight_figures, ground_level,  # noqa: E402
+                            interpolate, read_tlog, settled_window)
+from px4_flight import POSCTL_MAIN_MODE, FlightSpec, fly_many  # noqa: E402
+
+pytestmark = pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_sitl.missing_reason())
+
+MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
+TOUCHDOWN_MAX = 0.5          # m/s by truth, the issue's goal
+TRACKING_RATIO = 0.5         # MSMC estimate-vs-reference RMS / PX4's own position control's
+RATE_SCATTER = 1.15          # 3 sigma of an RMS over ~200 independent samples
+PEAK_MAX = 10.0              # PSD peak / octave background
+GPS_GRADE_M = 1.0            # m, truth vs estimate RMS in flight
+CLOCK_MATCH_S = 0.15         # s, about four truth samples
+COM_OF_LOSS_T = 1.0          # s, PX4's offboard-loss timeout (px4-offboard-facts section 2)
+ACTION_DELAY = 3.0           # s into the mission phase
+CONCURRENCY = 6              # PX4 ~13 % and a companion ~7 % of a core each: about 1.2 cores
+
+# Longest first, so that the waves of concurrent flights end together.
+FLIGHTS = {
+    "figure8/msmc": FlightSpec("figure8", "msmc"),
+    "figure8/px4_position": FlightSpec("figure8", "px4_position"),
+    "figure8/geometric": FlightSpec("figure8", "geometric"),
+    "circle/msmc": FlightSpec("circle", "msmc"),
+    "circle/px4_position": FlightSpec("circle", "px4_position"),
+    "circle/cascade": FlightSpec("circle", "cascade"),
+    "paper_stabilize/msmc": FlightSpec("paper_stabilize", "msmc"),
+    "paper_stabilize/px4_position": FlightSpec("paper_stabilize", "px4_position"),
+    "paper_takeoff_hover_land/msmc": FlightSpec("paper_takeoff_hover_land", "msmc"),
+    "paper_takeoff_hover_land/px4_position": FlightSpec("paper_takeoff_hover_land", "px4_position"),
+    # Faults, flown with the cascade: they test the sequence and PX4's reactions, not a controller.
+    "sigint": FlightSpec("circle", "cascade", action="sigint", action_delay=ACTION_DELAY),
+    "override": FlightSpec("paper_takeoff_hover_land", "cascade", action="gcs_posctl", action_delay=ACTION_DELAY,
+                           tail=3.0),
+    "killed": FlightSpec("paper_takeoff_hover_land", "cascade", action="sigkill", action_delay=ACTION_DELAY,
+                         tail=COM_OF_LOSS_T + 4.0),
+}
+MISSION_FLIGHTS = [k for k, s in FLIGHTS.items() if s.action is None]
+MPC_Z_VEL_MAX_DN = 1.5       # m/s, the fastest descent of any PX4 position-controlled mode
+
+
+def assert_on_the_ground(height, velocity):
+    """At rest, no higher than the take-off ground (by truth). SIH's ground stops a vehicle only while the
+    net force points down, so a landing vehicle still braking may come to rest a little below it."""
+    assert np.all(height < 0.1) and np.all(np.linalg.norm(velocity, axis=1) < 0.05), (height, velocity)
+
+
+class Result:
+    """One flight with its log and figures read once."""
+
+    def __init__(self, flight):
+        self.flight = flight
+        self.log: FlightLog | None = read_tlog(flight.log_path) if flight.log_path else None
+        self.figures: dict = {}
+        self.settled: dict = {}
+        if self.log is not None and flight.truth is not None:
+            self.figures = flight_figures(self.log, flight.truth, flight.spec.mission)
+            win = settled_window(self.log)
+            self.settled = flight_figures(self.log, flight.truth, flight.spec.mission, window=win) if win else {}
+
+    def describe(self) -> str:
+        f = self.flight
+        return (f"{f.spec.label}: exit {f.returncode} {f.error}\n" + f.stdout[-2500:] + f.stderr[-800:]
+                + "\n" + "\n".join(f.px4_log.splitlines()[-15:]))
+
+    def rate_figures(self) -> dict:
+        """Rate figures over the mission phase; for the step of paper_stabilize, once it has been flown."""
+        return self.settled if self.flight.spec.mission == "paper_stabilize" else self.figures
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    """Every flight of the module, flown concurrently on fresh PX4 instances (each always stopped)."""
+    root = tmp_path_factory.mktemp("px4_flights")
+    done = fly_many(list(FLIGHTS.values()), concurrency=CONCURRENCY, log_root=root)
+    return {label: Result(f) for label, f in zip(FLIGHTS, done)}
+
+
+@pytest.fixture
+def px4():
+    """A fresh PX4 SITL of its own; stopped after the test, also when it fails."""
+    instance = px4_sitl.start_px4()
+    try:
+        yield instance
+    finally:
+        instance.stop()
+
+
+def test_dry_run_against_fresh_px4(px4, tmp_path):
+    """The companion finds PX4 on its onboard link, checks it and sends nothing that changes it."""
+    done = subprocess.run([sys.executable, "-m", "companion.cli", "--connect", px4.connect, "--dry-run",
+                           "--log-dir", str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"connected to system {px4.sysid} component 1, PX4" in done.stdout
+    log = read_tlog(next(tmp_path.glob("*.tlog")))
+    assert log.sysid == px4.sysid and log.odo_wall.size > 0
+    assert log.setpoint_wall.size == 0 and not np.any(log.hb_base_mode & 128)
+
+
+# -- missions ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("label", MISSION_FLIGHTS)
+def test_mission_completes_and_ends_disarmed_on_the_ground(flights, label):
+    r = flights[label]
+    assert r.flight.returncode == 0, r.describe()
+    for event in ("connected", "streaming", "offboard", "armed", "landing", "landed", "disarmed"):
+        assert f"phase: {event}" in r.flight.stdout, r.describe()
+    assert not r.log.hb_base_mode[-1] & 128                    # PX4's last heartbeat: disarmed
+    truth = r.flight.truth
+    ground = ground_level(r.log, truth)
+    after = truth.time >= r.log.hb_wall[np.nonzero(r.log.hb_base_mode & 128)[0][-1]]
+    assert after.any()
+    assert_on_the_ground(ground - truth.position[after, 2], truth.velocity[after])
+
+
+@pytest.mark.parametrize("label", MISSION_FLIGHTS + ["sigint"])
+def test_touchdown_is_soft_by_truth(flights, label):
+    r = flights[label]
+    speed = r.figures.get("touchdown_speed", math.nan)
+    assert speed <= TOUCHDOWN_MAX, f"touch-down at {speed:.2f} m/s by truth\n" + r.describe()
+
+
+@pytest.mark.parametrize("label", MISSION_FLIGHTS)
+def test_truth_and_estimate_are_aligned(flights, label):
+    """Truth and estimate on one wall clock and one origin: they agree as a GPS-grade EKF does, and on the
+    moving missions no clock shift matches them better than one within CLOCK_MATCH_S."""
+    r = flights[label]
+    assert r.figures.get("truth_vs_est", math.inf) <= GPS_GRADE_M, r.describe()
+    if r.flight.spec.mission in ("circle", "figure8"):
+        lag = estimate_lag(r.log, r.flight.truth, r.figures["window"])
+        assert abs(lag) <= CLOCK_MATCH_S, f"truth matches the estimate best {lag:+.2f} s off"
+
+
+@pytest.mark.parametrize("mission", MISSIONS)
+def test_msmc_tracks_at_half_px4_position_control(flights, mission):
+    """The issue's goal: the MSMC's estimate-vs-reference RMS in the mission phase is at most half of PX4's
+    own offboard position control on the same PX4."""
+    msmc, px4 = flights[f"{mission}/msmc"], flights[f"{mission}/px4_position"]
+    assert px4.flight.returncode == 0, px4.describe()
+    ours, theirs = msmc.figures.get("est_vs_ref", math.inf), px4.figures["est_vs_ref"]
+    assert ours <= TRACKING_RATIO * theirs, f"msmc {ours:.3f} m vs PX4 position control {theirs:.3f} m"
+
+
+@pytest.mark.parametrize("source", ["est", "truth"])
+@pytest.mark.parametrize("mission", MISSIONS)
+def test_msmc_rates_at_most_px4_position_control(flights, mission, source):
+    """The issue's goal: no more roll/pitch rate RMS than PX4's own position control (no limit cycle)."""
+    ours = flights[f"{mission}/msmc"].rate_figures().get(f"rate_rms_{source}", (math.inf, math.inf))
+    theirs = flights[f"{mission}/px4_position"].rate_figures()[f"rate_rms_{source}"]
+    for axis, a, b in zip(("roll", "pitch"), ours, theirs):
+        assert a <= RATE_SCATTER * b, f"{axis} rate RMS by {source}: msmc {a:.3f} vs PX4 {b:.3f} rad/s"
+
+
+@pytest.mark.parametrize("source", ["est", "truth"])
+@pytest.mark.parametrize("label", [f"{m}/msmc" for m in MISSIONS] + [f"{m}/px4_position" for m in MISSIONS])
+def test_no_spectral_peak_stands_out(flights, label, source):
+    spectrum = flights[label].rate_figures().get(f"spectrum_{source}")
+    assert spectrum is not None and spectrum.prominence <= PEAK_MAX, \
+        f"roll/pitch rate peak at {spectrum.frequency:.2f} Hz, {spectrum.prominence:.0f} x its background"
+
+
+# -- faults -----------------------------------------------------------------------------------------
+def test_operator_override_to_position_yields_without_fighting(flights):
+    r = flights["override"]
+    f = r.flight
+    assert f.returncode == 1, r.describe()
+    assert "vehicle left OFFBOARD (now POSCTL)" in f.stdout, r.describe()
+    assert f.action_time is not None
+    t_pos = r.log.first_heartbeat_in_main_mode(POSCTL_MAIN_MODE, after=f.action_time)
+    assert t_pos is not None
+    assert not np.any(r.log.setpoint_wall > t_pos), "setpoints after PX4 showed Position"
+    # PX4 holds the vehicle in Position until it is stopped: in the air, by truth.
+    truth = f.truth
+    ground = ground_level(r.log, truth)
+    after = truth.time > t_pos
+    assert after.any() and np.min(ground - truth.position[after, 2]) > 2.0
+    assert f.gcs_heartbeats and all((c >> 16) & 0xFF == POSCTL_MAIN_MODE and b & 128
+                                    for t, b, c in f.gcs_heartbeats if t > f.exit_time)
+
+
+def test_companion_killed_px4_failsafe_takes_over_and_log_reads(flights, tmp_path):
+    r = flights["killed"]
+    f = r.flight
+    assert f.returncode == -9, r.describe()
+    # The log up to the kill reads with pymavlink and log2csv, with control records of the mission phase.
+    assert r.log is not None and r.log.ctl_wall.size > 0
+    mission = r.log.phase == 6
+    t_mission = r.log.control("t_mission")[mission, 0]
+    assert t_mission.size and t_mission.max() - t_mission.min() >= ACTION_DELAY - 1.0
+    out = subprocess.run([sys.executable, str(REPO / "tools" / "log2csv.py"), str(f.log_path), "--out",
+                          str(tmp_path / "csv")], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert len((tmp_path / "csv" / "control.csv").read_text().splitlines()) > 1
+    # PX4's offboard-loss failsafe: Position, no earlier than COM_OF_LOSS_T after the last setpoint.
+    last_setpoint = float(r.log.setpoint_wall[-1])
+    t_pos = next((t for t, b, c in f.gcs_heartbeats if t > f.action_time and (c >> 16) & 0xFF == POSCTL_MAIN_MODE),
+                 None)
+    assert t_pos is not None, "PX4 never showed Position after the kill\n" + r.describe()
+    assert t_pos - last_setpoint >= COM_OF_LOSS_T
+    assert "Failsafe activated" in f.px4_log
+    # PX4 flies on: with no manual control its Position task cannot run and it descends under control.
+    truth = f.truth
+    after = truth.time > f.action_time
+    assert np.max(truth.velocity[after, 2]) <= MPC_Z_VEL_MAX_DN, "the vehicle fell after the kill"
+    assert f.gcs_heartbeats[-1][1] & 128                        # still armed
+
+
+def test_ctrl_c_lands_under_control_and_exits_1(flights):
+    r = flights["sigint"]
+    f = r.flight
+    assert f.returncode == 1, r.describe()
+    assert "landing under control" in f.stdout and "phase: disarmed" in f.stdout, r.describe()
+    assert not r.log.hb_base_mode[-1] & 128
+    truth = f.truth
+    ground = ground_level(r.log, truth)
+    t_disarm = r.log.hb_wall[np.nonzero(r.log.hb_base_mode & 128)[0][-1]]
+    after = truth.time >= t_disarm
+    assert after.any()
+    assert_on_the_ground(ground - truth.position[after, 2], truth.velocity[after])
+    # It landed where it was interrupted (horizontally within the GPS-grade error), not at home.
+    offset = arm_offset(r.log, truth)
+    at_sigint = interpolate(truth.time, truth.position, np.array([f.action_time]))[0] + offset
+    landed = truth.position[after][-1] + offset
+    assert np.linalg.norm((landed - at_sigint)[:2]) < 1.0

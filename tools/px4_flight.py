@@ -1,0 +1,323 @@
+"""Fly the companion against a fresh real PX4 SITL (SIH), with SIH's ground truth recorded beside its log.
+
+    flight = fly_px4(FlightSpec("circle", controller="cascade"))      # PX4 is always stopped
+    flights = fly_many([FlightSpec("circle"), FlightSpec("figure8")], concurrency=6)
+
+Each flight boots its own PX4 (``tools/px4_sitl.start_px4``, a free instance), records SIH's truth
+(``TruthRecorder``) and runs ``companion`` as a subprocess on PX4's onboard link. ``action``
+disturbs the flight once the companion prints ``phase: mission`` (plus ``action_delay`` s):
+"sigint", "sigkill" or "gcs_posctl" (a ground station on PX4's GCS link switches to Position).
+A ``Gcs`` on PX4's GCS link records PX4's heartbeats whenever ``gcs`` is set (always for actions).
+
+Setups (``setup=``) say how PX4's estimator is fed: "gps" is PX4's default GPS-grade EKF2.
+Another setup (e.g. a mocap-grade one: external-vision ODOMETRY to EKF2) is a ``Setup`` subclass
+registered in ``SETUPS``: ``prepare`` may set parameters and reboot PX4 in its workdir, ``start``
+runs what feeds the estimator during the flight (it may listen to SIH's truth through
+``TruthRecorder.add_listener``), ``stop`` ends it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "tools"))
+
+from px4_sitl import Px4Sitl, TruthRecorder, TruthTrace, start_px4  # noqa: E402
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+ACTIONS = ("sigint", "sigkill", "gcs_posctl")
+POSCTL_MAIN_MODE = 3
+MSG_HEARTBEAT = 0
+
+
+# -- setups --------------------------------------------------------------------------------------
+class Setup:
+    """How PX4's estimator is fed during a flight; the base class is PX4's default (GPS-grade EKF2)."""
+
+    name = "gps"
+
+    def prepare(self, px4: Px4Sitl) -> Px4Sitl:
+        """Configure the freshly booted PX4 (parameters, reboot); returns the PX4 to fly."""
+        return px4
+
+    def start(self, px4: Px4Sitl, truth: TruthRecorder) -> None:
+        """Start whatever feeds the estimator during the flight."""
+
+    def stop(self) -> None:
+        """Stop it (always called, also after a failure)."""
+
+
+class GpsSetup(Setup):
+    """PX4 SIH as it boots: EKF2 on simulated IMU, baro, magnetometer and GPS (20-40 cm from truth)."""
+
+
+SETUPS: dict[str, type[Setup]] = {"gps": GpsSetup}
+PLANNED_SETUPS = {"mocap": "the mocap-grade setup (external-vision ODOMETRY to EKF2) is built on branch mocap; "
+                           "register it in tools/px4_flight.SETUPS"}
+
+
+def make_setup(name: str) -> Setup:
+    if name in SETUPS:
+        return SETUPS[name]()
+    if name in PLANNED_SETUPS:
+        raise ValueError(f"setup {name!r} is not available here: {PLANNED_SETUPS[name]}")
+    raise ValueError(f"setup must be one of {', '.join(SETUPS)}, got {name!r}")
+
+
+# -- a ground station on PX4's GCS link -----------------------------------------------------------
+class Gcs:
+    """A ground station on PX4's GCS link (from an ephemeral port): heartbeats at 1 Hz, records PX4's
+    heartbeats as (wall time [unix s], base_mode, custom_mode), sends mode changes. With ``sticks`` it
+    streams MANUAL_CONTROL with centred sticks at 10 Hz, as QGroundControl with a joystick does: PX4
+    offers Position to an operator only with a manual control input (SITL has COM_RC_IN_MODE 1)."""
+
+    def __init__(self, px4: Px4Sitl, sysid: int = 255, compid: int = 190, sticks: bool = False):
+        self.px4 = px4
+        self.address = px4.gcs_address
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.mav = mavlink2.MAVLink(None, sysid, compid)
+        self.mav.robust_parsing = True
+        self.heartbeats: list[tuple[float, int, int]] = []
+        self.sticks = sticks
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"gcs-{px4.instance}", daemon=True)
+        self._thread.start()
+
+    def _send(self, msg) -> None:
+        try:
+            self.sock.sendto(msg.pack(self.mav), self.address)
+        except OSError:
+            pass
+
+    def _run(self) -> None:
+        next_hb = next_sticks = 0.0
+        while not self._stop.is_set():
+            now = time.time()
+            if now >= next_hb:
+                self._send(self.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                     mavlink2.MAV_STATE_ACTIVE))
+                next_hb = now + 1.0
+            if self.sticks and now >= next_sticks:
+                # x, y, r centred (0), throttle z centred (500 of 0..1000: hold altitude in Position).
+                self._send(self.mav.manual_control_encode(self.px4.sysid, 0, 0, 500, 0, 0))
+                next_sticks = now + 0.1
+            try:
+                data = self.sock.recv(65536)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            # Only heartbeats are decoded: PX4's GCS link streams ~400 messages/s.
+            if len(data) < 12 or data[0] != 0xFD or int.from_bytes(data[7:10], "little") != MSG_HEARTBEAT:
+                continue
+            for msg in self.mav.parse_buffer(data) or ():
+                if msg.get_msgId() == MSG_HEARTBEAT and msg.get_srcComponent() == 1:
+                    self.heartbeats.append((time.time(), msg.base_mode, msg.custom_mode))
+
+    def set_mode(self, main: int, sub: int = 0) -> None:
+        """DO_SET_MODE (custom main/sub mode) to PX4, as QGroundControl sends it."""
+        self._send(self.mav.command_long_encode(self.px4.sysid, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0,
+                                                mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0))
+
+    def first_in_mode(self, main: int, after: float = 0.0) -> float | None:
+        """Wall time of the first heartbeat after ``after`` showing PX4 main mode ``main``."""
+        for t, _, custom in self.heartbeats:
+            if t >= after and (custom >> 16) & 0xFF == main:
+                return t
+        return None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sock.close()
+
+
+# -- one flight --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FlightSpec:
+    """One companion flight on a fresh PX4: mission, flyer (``--controller``), setup, extras."""
+
+    mission: str
+    controller: str = "msmc"
+    setup: str = "gps"
+    companion_args: tuple[str, ...] = ()
+    action: str | None = None          # one of ACTIONS, once "phase: mission" is printed
+    action_delay: float = 3.0          # s after "phase: mission"
+    tail: float = 2.0                  # s PX4 runs on after the companion ended (PX4's own reaction)
+    gcs: bool = False
+    timeout: float = 240.0
+    name: str = ""
+
+    @property
+    def label(self) -> str:
+        return self.name or f"{self.mission}/{self.controller}" + (f"/{self.action}" if self.action else "")
+
+
+@dataclass
+class Px4Flight:
+    """What one flight left: the companion's exit code, output and log, SIH's truth, PX4's log."""
+
+    spec: FlightSpec
+    returncode: int | None
+    stdout: str
+    stderr: str
+    log_path: Path | None
+    truth: TruthTrace | None
+    px4_log: str
+    instance: int
+    wall_time: float
+    lines: list[tuple[float, str]] = field(default_factory=list)   # (wall time [unix s], stdout line)
+    action_time: float | None = None     # wall time [unix s] the action was taken
+    exit_time: float | None = None       # wall time [unix s] the companion ended
+    gcs_heartbeats: list = field(default_factory=list)
+    error: str = ""
+
+    def line_time(self, needle: str) -> float | None:
+        """Wall time of the first stdout line containing ``needle``."""
+        return next((t for t, line in self.lines if needle in line), None)
+
+
+def _companion_command(spec: FlightSpec, px4: Px4Sitl, log_dir: Path) -> list[str]:
+    return [sys.executable, "-m", "companion.cli", "--connect", px4.connect, "--yes", "--mission", spec.mission,
+            "--controller", spec.controller, "--log-dir", str(log_dir), *spec.companion_args]
+
+
+def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: bool = False) -> Px4Flight:
+    """Fly ``spec`` on a fresh PX4 and return the outcome; PX4, truth and helpers are always stopped."""
+    if spec.action is not None and spec.action not in ACTIONS:
+        raise ValueError(f"action must be one of {', '.join(ACTIONS)}, got {spec.action!r}")
+    log_dir = Path(log_dir or tempfile.mkdtemp(prefix="px4_flight_"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    setup = make_setup(spec.setup)
+    t0 = time.monotonic()
+    px4 = truth = gcs = proc = None
+    flight = Px4Flight(spec, None, "", "", None, None, "", -1, 0.0)
+    try:
+        px4 = start_px4()
+        flight.instance = px4.instance
+        px4 = setup.prepare(px4)
+        truth = TruthRecorder(px4)
+        truth.start()
+        setup.start(px4, truth)
+        if spec.gcs or spec.action is not None:
+            gcs = Gcs(px4, sticks=spec.action == "gcs_posctl")
+        proc = subprocess.Popen(_companion_command(spec, px4, log_dir), cwd=REPO, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        reader = threading.Thread(target=_read_lines, args=(proc, flight, gcs), daemon=True)
+        reader.start()
+        try:
+            proc.wait(timeout=spec.timeout)
+        except subprocess.TimeoutExpired:
+            flight.error = f"companion did not finish within {spec.timeout:g} s"
+            proc.kill()
+            proc.wait()
+        flight.exit_time = time.time()
+        reader.join(5.0)
+        flight.returncode = proc.returncode
+        flight.stderr = proc.stderr.read() if proc.stderr else ""
+        time.sleep(spec.tail)
+    except Exception as exc:  # the outcome records it; PX4 is stopped below
+        flight.error = flight.error or f"{type(exc).__name__}: {exc}"
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if gcs is not None:
+            gcs.close()
+            flight.gcs_heartbeats = list(gcs.heartbeats)
+        setup.stop()
+        if truth is not None:
+            truth.stop()
+            flight.truth = truth.trace() if len(truth) else None
+        if px4 is not None:
+            px4.stop()
+            flight.px4_log = px4.log_text
+            if not keep_px4_workdir:
+                shutil.rmtree(px4.workdir, ignore_errors=True)
+    flight.stdout = "".join(line for _, line in flight.lines)
+    _save(flight, log_dir)
+    logs = sorted(log_dir.glob("*.tlog"))
+    flight.log_path = logs[-1] if logs else None
+    flight.wall_time = time.monotonic() - t0
+    return flight
+
+
+def _save(flight: Px4Flight, log_dir: Path) -> None:
+    """Keep what the flight left beside its .tlog: the companion's output, PX4's log, SIH's truth."""
+    (log_dir / "companion.out").write_text("".join(f"{t:.6f} {line}" for t, line in flight.lines) + flight.stderr)
+    (log_dir / "px4.log").write_text(flight.px4_log)
+    if flight.truth is not None:
+        tr = flight.truth
+        np.savez(log_dir / "truth.npz", time=tr.time, position=tr.position, velocity=tr.velocity, q=tr.q,
+                 omega=tr.omega, origin=np.array(tr.origin))
+
+
+def load_truth(path: str | Path) -> TruthTrace:
+    """A ``truth.npz`` written beside a flight's log."""
+    d = np.load(path)
+    return TruthTrace(d["time"], d["position"], d["velocity"], d["q"], d["omega"], tuple(d["origin"]))
+
+
+def _read_lines(proc, flight: Px4Flight, gcs: Gcs | None) -> None:
+    """Collect the companion's stdout with wall stamps and take the spec's action when due."""
+    spec = flight.spec
+    timer = None
+    for line in proc.stdout:
+        flight.lines.append((time.time(), line))
+        if spec.action is not None and timer is None and "phase: mission" in line:
+            timer = threading.Timer(spec.action_delay, _act, args=(proc, flight, gcs))
+            timer.daemon = True
+            timer.start()
+    if timer is not None:
+        timer.cancel()
+
+
+def _act(proc, flight: Px4Flight, gcs: Gcs | None) -> None:
+    if proc.poll() is not None:
+        return
+    flight.action_time = time.time()
+    action = flight.spec.action
+    if action == "sigint":
+        proc.send_signal(signal.SIGINT)
+    elif action == "sigkill":
+        proc.send_signal(signal.SIGKILL)
+    elif action == "gcs_posctl" and gcs is not None:
+        gcs.set_mode(POSCTL_MAIN_MODE)
+
+
+def fly_many(specs: list[FlightSpec], concurrency: int = 6, stagger: float = 1.0,
+             log_root: Path | None = None) -> list[Px4Flight]:
+    """Fly every spec, ``concurrency`` at a time (PX4 runs in real time), starts ``stagger`` s apart."""
+    log_root = Path(log_root or tempfile.mkdtemp(prefix="px4_flights_"))
+    lock = threading.Lock()
+    next_start = [time.monotonic()]
+
+    def run(indexed):
+        i, spec = indexed
+        with lock:
+            wait = next_start[0] - time.monotonic()
+            next_start[0] = max(next_start[0], time.monotonic()) + stagger
+        if wait > 0:
+            time.sleep(wait)
+        return fly_px4(spec, log_root / f"{i:02d}_{spec.label.replace('/', '_')}")
+
+    with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
+        return list(pool.map(run, enumerate(specs)))
