@@ -277,3 +277,24 @@ def test_bad_config_exit_2_one_line(tmp_path):
                  timeout=60)
     assert flight.returncode == 2
     assert len(flight.stderr.strip().splitlines()) == 1 and "geofence.min/max" in flight.stderr
+
+
+def test_px4_position_flyer_hands_the_reference_to_px4(tmp_path):
+    """--controller px4_position: in flight only SET_POSITION_TARGET_LOCAL_NED (the reference, 50 Hz), body
+    rates only before arming and for the thrust cut; the same sequence ends disarmed."""
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-period", "0.02"],
+                 ["--controller", "px4_position", "--rate", "50"], log_dir=tmp_path / "logs")
+    assert flight.returncode == 0, flight.stdout + flight.stderr
+    msgs = _tlog_messages(flight.log_path)
+    targets = [m for m in msgs if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert targets and all(m.type_mask == 0 and m.coordinate_frame == 1 and m.target_system == 1 for m in targets)
+    t = np.array([m.time_boot_ms for m in targets]) * 1e-3
+    assert np.median(np.diff(t)) == pytest.approx(0.02, abs=0.002)
+    c = flight.load_control(tmp_path / "csv")
+    flying = np.isin(c["phase_name"], ("takeoff", "mission", "landing"))
+    assert flying.sum() == len(targets)                     # one control record per target sent
+    first, last = (next(i for i, m in enumerate(msgs) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"),
+                   max(i for i, m in enumerate(msgs) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"))
+    assert not any(m.get_type() == "SET_ATTITUDE_TARGET" for m in msgs[first:last])
+    rms, _ = flight.error_after(6.0, phases=("mission",))
+    assert rms < 0.1                                         # PX4's (the mock's) position control holds the hover
