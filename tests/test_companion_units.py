@@ -217,6 +217,13 @@ class Sim:
     def events(self):
         return [a.value for a in self.actions if a.kind == "event"]
 
+    def fly_to(self, phase):
+        """Start the flight and step until the sequence is in ``phase``."""
+        self.step()
+        self.actions += self.seq.start(self.now)
+        while self.seq.phase != phase:
+            self.step()
+
     def run_until_done(self, limit=200.0):
         self.step()
         self.actions += self.seq.start(self.now)
@@ -290,10 +297,7 @@ def test_touchdown_on_contact_wherever_the_ground_is(ground_bias):
     """The real ground 0.6 m below or above the estimated one (a GPS-grade EKF): the vehicle meets it at
     the crawl speed, touch-down is declared on contact, thrust is cut, and the flight ends disarmed."""
     sim = Sim()
-    sim.step()
-    sim.actions += sim.seq.start(sim.now)
-    while sim.seq.phase != "mission":
-        sim.step()
+    sim.fly_to("mission")
     sim.ground += ground_bias                      # the estimate drifts in flight
     while sim.seq.phase != "landed" and sim.seq.exit_code is None:
         sim.step()
@@ -306,10 +310,7 @@ def test_touchdown_on_contact_wherever_the_ground_is(ground_bias):
 
 def test_px4_land_detector_ends_the_descent():
     sim = Sim()
-    sim.step()
-    sim.actions += sim.seq.start(sim.now)
-    while sim.seq.phase != "landing":
-        sim.step()
+    sim.fly_to("landing")
     sim.step()
     assert sim.seq.phase == "landing"
     sim.status.landed_state = 1                   # PX4: ON_GROUND
@@ -319,9 +320,8 @@ def test_px4_land_detector_ends_the_descent():
 
 def _hover_in_the_crawl(sim, height=0.8):
     """Fly to the crawl, then stop following: the vehicle hovers at ``height`` by the estimate."""
-    sim.step()
-    sim.actions += sim.seq.start(sim.now)
-    while sim.seq.phase != "landing" or sim.seq.height() > height:
+    sim.fly_to("landing")
+    while sim.seq.height() > height:
         sim.step()
     sim.follow = False
     sim.vel[:] = 0.0
@@ -368,10 +368,7 @@ def test_false_contact_in_the_air_resumes_then_hands_over_to_px4_land():
 
 def test_touchdown_missing_hands_over_to_px4_land():
     sim = Sim()
-    sim.step()
-    sim.actions += sim.seq.start(sim.now)
-    while sim.seq.phase != "mission":
-        sim.step()
+    sim.fly_to("mission")
     sim.ground += 3.0                              # the ground is far below where the crawl ends
     while sim.seq.phase != "aborting" and sim.seq.exit_code is None:
         sim.step()
