@@ -74,7 +74,7 @@ class Companion:
         self.telemetry = Telemetry(TelemetryLimits(tl.max_position, tl.max_speed, tl.max_rate), source,
                                    velocity_filter=ConsistentVelocity(tl.velocity_from_position_s))
         self.timesync = TimeSync()
-        self.step = ControlStep(controller, cfg, options.rate, self.timesync)
+        self.step = ControlStep(controller, cfg, options.rate, self.timesync, self.status)
         self.operator = Operator(options.quiet, options.log_level)
         self.interrupts = Interrupts()
         self.log_path = new_log_path(options.log_dir)
@@ -297,7 +297,7 @@ class Companion:
     def _on_fresh_state(self, arrival: float, now: float) -> None:
         t, state = self.telemetry.time, self.telemetry.state
         self._handle(self.flight.on_state(t, state, now), now)
-        if not self.flight.streaming or not self.step.due(t):
+        if not self.flight.streaming or not self.step.due(t, self.flight.setpoint_kind):
             return
         kind, sent = self.step.run(t, state, self.flight, arrival)
         if not sent:

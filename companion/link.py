@@ -24,6 +24,7 @@ mavlink = mavutil.mavlink
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 MAV_COMP_ID_AUTOPILOT1 = 1
 ATTITUDE_IGNORE = 128
+POSITION_TARGET_USE_ALL = 0      # type_mask: position, velocity, acceleration, yaw and yaw rate all used
 IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
 
 TlogHook = Callable[[int, bytes], None]
@@ -146,6 +147,21 @@ class MavLink:
         self.mav.set_attitude_target_send(time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component,
                                           ATTITUDE_IGNORE, IDENTITY_QUATERNION, roll_rate, pitch_rate,
                                           yaw_rate, thrust)
+        return True
+
+    def send_position_target(self, time_boot_ms: int, position, velocity, acceleration, yaw: float,
+                             yaw_rate: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, type_mask 0: position [m], velocity [m/s] and
+        acceleration [m/s^2] in NED, yaw [rad] and yaw rate [rad/s]; PX4's own position control flies it.
+
+        A target with a non-finite value is never sent: returns False.
+        """
+        values = (*position, *velocity, *acceleration, yaw, yaw_rate)
+        if not all(math.isfinite(float(v)) for v in values):
+            return False
+        self.mav.set_position_target_local_ned_send(
+            time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
+            POSITION_TARGET_USE_ALL, *(float(v) for v in values))
         return True
 
     def send_command_long(self, command: int, params: tuple, confirmation: int = 0) -> None:

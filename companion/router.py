@@ -70,6 +70,9 @@ class MessageRouter:
         elif kind == "EXTENDED_SYS_STATE":
             if from_autopilot:
                 status.landed_state = msg.landed_state
+        elif kind == "ATTITUDE_TARGET":
+            if from_autopilot:
+                status.thrust_setpoint = msg.thrust
         elif kind == "COMMAND_ACK":
             us = self.link.source
             ours = msg.target_system in (0, us[0]) and msg.target_component in (0, us[1])
