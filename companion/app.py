@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.console import EXIT_FAILED as EXIT_ABORTED, EXIT_OK
 from companion.control_step import ControlStep
 from companion.controllers import Controller
 from companion.flight import Action, ActionKind, Command, FlightSequence, Phase, SetpointKind
@@ -36,8 +37,6 @@ from companion.settings import CompanionConfig
 from companion.system import (AutopilotStatus, CommandSender, Telemetry, TelemetryLimits, TimeSync,
                               FAST_UNUSED_STREAMS, LANDED_STATE_ON_GROUND, is_autopilot_heartbeat,
                               set_mode_params)
-
-EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
 
 
 @dataclass

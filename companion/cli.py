@@ -7,36 +7,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import socket
 import sys
 from pathlib import Path
 
-EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
+from companion.console import EXIT_USAGE, Parser, number, run, writable_dir
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        print(f"companion: error: {message} (see companion --help)", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
-
-
-def _rate(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of Hz, got {text!r}") from None
-    if not 1.0 <= value <= 250.0:
-        raise argparse.ArgumentTypeError(f"must be in [1, 250] Hz, got {text}")
-    return value
-
-
-def _id(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number in [1, 255], got {text!r}") from None
-    if not 1 <= value <= 255:
-        raise argparse.ArgumentTypeError(f"must be in [1, 255], got {text}")
-    return value
+_rate = number(1.0, 250.0, float, "Hz")
+_id = number(1, 255, int)
+_baud = number(50, 10_000_000, int, "bit/s")
 
 
 def _latency(text: str) -> str:
@@ -51,25 +31,19 @@ def _latency(text: str) -> str:
     return text
 
 
-def _baud(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of bit/s in [50, 10000000], got {text!r}") from None
-    if not 50 <= value <= 10_000_000:
-        raise argparse.ArgumentTypeError(f"must be in [50, 10000000] bit/s, got {text}")
-    return value
-
-
 def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT (e.g. 127.0.0.1:9870), got {text!r}")
+    try:
+        socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError):
+        raise argparse.ArgumentTypeError(f"unknown host {host!r} (an IPv4 address or name)") from None
     return host, int(port)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="companion", description="Fly a PX4 multicopter in OFFBOARD with the adaptive "
+    p = Parser(prog="companion", description="Fly a PX4 multicopter in OFFBOARD with the adaptive "
                 "multiple-sliding-mode MRP controller (body rates + thrust over MAVLink).")
     p.add_argument("--connect", required=True, metavar="URL",
                    help="pymavlink connection string: udp:HOST:PORT (listen), udpin:, udpout:, tcp:HOST:PORT, "
@@ -101,45 +75,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run("companion", _main, argv)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     try:
         from companion.app import Companion, Options
-        from companion.config import ConfigError
         from companion.controllers import companion_controller
         from companion.link import LinkError
         from companion.mission import load_mission
         from companion.settings import DEFAULT_PATH, load_settings
-    except Exception as exc:  # a broken installation
-        print(f"companion: error: cannot import the companion: {exc}", file=sys.stderr)
+    except ImportError as exc:  # a broken installation, e.g. numba missing
+        print(f"companion: error: cannot import the companion ({exc}); see README.md, section Installing",
+              file=sys.stderr)
         return EXIT_USAGE
-    try:
-        cfg, gains = load_settings(args.config)
-        mission = load_mission(args.mission)
-        if args.latency_compensation is not None:
-            mode = args.latency_compensation
-            link = (dataclasses.replace(cfg.link, latency_compensation=mode) if mode in ("auto", "off") else
-                    dataclasses.replace(cfg.link, latency_compensation="fixed", latency_s=float(mode)))
-            cfg = dataclasses.replace(cfg, link=link)
-        controller = companion_controller(args.controller, gains)
-    except ConfigError as exc:
-        print(f"companion: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=args.log_dir,
+    cfg, gains = load_settings(args.config)
+    mission = load_mission(args.mission)
+    if args.latency_compensation is not None:
+        mode = args.latency_compensation
+        link = (dataclasses.replace(cfg.link, latency_compensation=mode) if mode in ("auto", "off") else
+                dataclasses.replace(cfg.link, latency_compensation="fixed", latency_s=float(mode)))
+        cfg = dataclasses.replace(cfg, link=link)
+    controller = companion_controller(args.controller, gains)
+    log_dir = writable_dir(args.log_dir, "--log-dir")
+    options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
                       live_udp=args.live_udp, quiet=args.quiet, log_level=args.log_level, log_file=args.log_file,
                       config_file=str(args.config) if args.config else f"{DEFAULT_PATH} (default)")
-    app = Companion(options, cfg, controller, mission)
     try:
-        return app.run()
+        return Companion(options, cfg, controller, mission).run()
     except LinkError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("companion: interrupted", file=sys.stderr)
-        return EXIT_ABORTED
-    except Exception as exc:  # never a traceback for the operator; the log keeps what happened
-        print(f"companion: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return EXIT_ABORTED
 
 
 if __name__ == "__main__":

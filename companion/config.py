@@ -194,10 +194,14 @@ def resolve(name_or_path: str | Path, folder: str) -> Path:
     A bare name that is not shipped raises a ConfigError listing the names that are.
     """
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists() or len(path.parts) > 1:
-        return path
-    shipped = CONFIG_DIR / folder / f"{name_or_path}.toml"
-    if not shipped.is_file():
+    try:
+        if path.suffix == ".toml" or path.exists() or len(path.parts) > 1:
+            return path
+        shipped = CONFIG_DIR / folder / f"{name_or_path}.toml"
+        found = shipped.is_file()
+    except (OSError, ValueError) as exc:             # a name too long for the file system, a NUL byte
+        raise ConfigError(f"{str(name_or_path)[:80]!r}: not a usable file name ({exc})") from None
+    if not found:
         kind = folder.rstrip("s")
         raise ConfigError(f"no {kind} named {str(name_or_path)!r}: the shipped {folder} are "
                           f"{', '.join(available(folder)) or 'none'}; or give the path of a TOML file")

@@ -33,11 +33,34 @@ class LinkError(RuntimeError):
     """The connection string cannot be opened."""
 
 
+NETWORK_PREFIXES = ("udp:", "udpin:", "udpout:", "udpbcast:", "tcp:", "tcpin:")
+
+
+def _check_device(url: str) -> None:
+    """A connection string that is not a network address must name a serial device (a terminal):
+    pymavlink would open any other file as a log to replay."""
+    if url.startswith(NETWORK_PREFIXES):
+        return
+    try:
+        fd = os.open(url, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except (OSError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise LinkError(f"cannot open {url[:80]!r}: {reason} (expected udpin:HOST:PORT, udpout:, "
+                        f"tcp: or a serial device)") from None
+    try:
+        if not os.isatty(fd):
+            raise LinkError(f"cannot open {url[:80]!r}: not a serial device (expected udpin:HOST:PORT, "
+                            f"udpout:, tcp: or a serial device)")
+    finally:
+        os.close(fd)
+
+
 class MavLink:
     """A MAVLink 2 connection with a tlog hook and counters of dropped packets."""
 
     def __init__(self, url: str, source_system: int = 1, source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
                  baud: int = 57600, tlog: TlogHook | None = None):
+        _check_device(url)
         try:
             self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=source_system,
                                                    source_component=source_component, robust_parsing=True,

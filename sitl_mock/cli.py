@@ -6,29 +6,14 @@ import argparse
 import json
 import math
 import signal
+import socket
 import sys
 from pathlib import Path
 
 from companion.config import ConfigError
+from companion.console import EXIT_USAGE, Parser, UsageError, number, run
 from sitl_mock.disturbance import MODELS, Gust
 from sitl_mock.vehicle import load_vehicle
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        self.exit(2, f"sitl-mock: error: {message}\n")
-
-
-def _number(lo: float, hi: float, kind=float):
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number in [{lo:g}, {hi:g}], got {text!r}") from None
-        if not (lo <= value <= hi) or (isinstance(value, float) and not math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"must be in [{lo:g}, {hi:g}], got {text!r}")
-        return value
-    return parse
 
 
 def _floats(text: str, count: int) -> tuple[float, ...]:
@@ -74,34 +59,56 @@ def _gust(text: str) -> Gust:
     return Gust(start, duration, force, torque)
 
 
+def _host(text: str) -> str:
+    try:
+        socket.getaddrinfo(text, 0, socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError):
+        raise argparse.ArgumentTypeError(f"unknown host {text[:80]!r} (an IPv4 address or name)") from None
+    return text
+
+
+def _port_file(text: str) -> Path:
+    path = Path(text)
+    if not text.strip() or not path.name:
+        raise argparse.ArgumentTypeError(f"expected a file name, got {text!r}")
+    try:
+        if path.exists() and not path.is_file():
+            raise argparse.ArgumentTypeError(f"{text!r} exists and is not a regular file")
+        if not path.parent.is_dir():
+            raise argparse.ArgumentTypeError(f"no folder {str(path.parent)!r}")
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{text[:80]!r}: {exc.strerror or exc}") from None
+    return path
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="sitl-mock", description="PX4 SITL (SIH quad) stand-in speaking MAVLink, flying the paper's "
+    p = Parser(prog="sitl-mock", description="PX4 SITL (SIH quad) stand-in speaking MAVLink, flying the paper's "
                                               "rigid-body dynamics.")
-    port = _number(1, 65535, int)
-    local_port = _number(0, 65535, int)
-    p.add_argument("--instance", type=_number(0, 99, int), default=0,
+    port = number(1, 65535, int)
+    local_port = number(0, 65535, int)
+    p.add_argument("--instance", type=number(0, 99, int), default=0,
                    help="PX4 SITL instance: ports 18570+N, 14580+N -> 14540+N, system id N+1")
     p.add_argument("--gcs-port", type=local_port, help="local UDP port of the GCS link (default 18570+N; 0 = any free)")
     p.add_argument("--gcs-remote-port", type=port, default=14550, help="GCS link sends to this port (14550)")
     p.add_argument("--onboard-port", type=local_port,
                    help="local UDP port of the onboard link (default 14580+N; 0 = any free)")
     p.add_argument("--onboard-remote-port", type=port, help="onboard link sends to this port (default 14540+N)")
-    p.add_argument("--remote-host", default="127.0.0.1", help="host both links send to until latched")
-    p.add_argument("--bind", default="0.0.0.0", help="address the links bind to")
+    p.add_argument("--remote-host", type=_host, default="127.0.0.1", help="host both links send to until latched")
+    p.add_argument("--bind", type=_host, default="0.0.0.0", help="address the links bind to")
     p.add_argument("--vehicle", default="default", help="vehicle file or preset name (default, sih)")
     p.add_argument("--disturbance", choices=MODELS, default="paper", help="disturbance model (default paper)")
-    p.add_argument("--speed", type=_number(0.01, 1000.0), default=1.0, help="simulation clock / wall clock")
+    p.add_argument("--speed", type=number(0.01, 1000.0), default=1.0, help="simulation clock / wall clock")
     p.add_argument("--lockstep", action="store_true", help="advance one period per received setpoint")
-    p.add_argument("--lockstep-period", type=_number(0.002, 1.0), default=0.01,
+    p.add_argument("--lockstep-period", type=number(0.002, 1.0), default=0.01,
                    help="simulated seconds per lockstep period, a multiple of 0.002 (0.01)")
-    p.add_argument("--lockstep-grace", type=_number(0.0005, 10.0), default=0.05,
+    p.add_argument("--lockstep-grace", type=number(0.0005, 10.0), default=0.05,
                    help="wall seconds to wait for a setpoint before advancing anyway (0.05)")
-    p.add_argument("--seed", type=_number(0, 2 ** 31 - 1, int), default=0, help="seed of noise, gusts, losses")
+    p.add_argument("--seed", type=number(0, 2 ** 31 - 1, int), default=0, help="seed of noise, gusts, losses")
     p.add_argument("--quiet", action="store_true", help="no state-change lines on stdout")
-    p.add_argument("--loss", type=_number(0.0, 1.0), default=0.0, help="fraction of datagrams lost both ways")
-    p.add_argument("--loss-in", type=_number(0.0, 1.0), help="fraction of incoming datagrams lost")
-    p.add_argument("--loss-out", type=_number(0.0, 1.0), help="fraction of outgoing messages lost")
-    p.add_argument("--latency", type=_number(0.0, 5.0), default=0.0,
+    p.add_argument("--loss", type=number(0.0, 1.0), default=0.0, help="fraction of datagrams lost both ways")
+    p.add_argument("--loss-in", type=number(0.0, 1.0), help="fraction of incoming datagrams lost")
+    p.add_argument("--loss-out", type=number(0.0, 1.0), help="fraction of outgoing messages lost")
+    p.add_argument("--latency", type=number(0.0, 5.0), default=0.0,
                    help="added one-way latency in simulated seconds, both directions")
     p.add_argument("--blackout", type=_blackout, action="append", default=[], metavar="START:DURATION",
                    help="send nothing during this simulated window (repeatable)")
@@ -109,11 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set the true mass at this simulated time (repeatable)")
     p.add_argument("--gust", type=_gust, action="append", default=[], metavar="START:DUR:FX,FY,FZ[:TX,TY,TZ]",
                    help="add a (1-cos) gust (repeatable)")
-    p.add_argument("--boot-checks-time", type=_number(0.0, 60.0), default=3.0,
+    p.add_argument("--boot-checks-time", type=number(0.0, 60.0), default=3.0,
                    help="simulated seconds after boot before arming is allowed (PX4 SITL: about 3)")
-    p.add_argument("--duration", type=_number(0.0, 1e9), default=math.inf,
+    p.add_argument("--duration", type=number(0.0, 1e9), default=math.inf,
                    help="exit after this many simulated seconds")
-    p.add_argument("--port-file", type=Path, default=None, metavar="PATH",
+    p.add_argument("--port-file", type=_port_file, default=None, metavar="PATH",
                    help='write {"gcs": PORT, "onboard": PORT} (the bound local ports) to PATH once the links are open')
     return p
 
@@ -123,6 +130,10 @@ def _terminate(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run("sitl-mock", _main, argv)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     period_ticks = args.lockstep_period / 0.002
     if abs(period_ticks - round(period_ticks)) > 1e-6:
@@ -147,6 +158,9 @@ def main(argv: list[str] | None = None) -> int:
                   boot_checks_time=args.boot_checks_time, duration=args.duration)
     try:
         server = MockServer(opt)
+    except socket.gaierror as exc:
+        print(f"sitl-mock: error: --bind/--remote-host: unknown host ({exc.strerror})", file=sys.stderr)
+        return EXIT_USAGE
     except OSError as exc:
         print(f"sitl-mock: error: cannot open UDP links: {exc}", file=sys.stderr)
         return 1

@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
+from companion.console import Parser, run  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.state import Reference, VehicleState  # noqa: E402
 from simulate import make_controller  # noqa: E402
@@ -93,12 +94,20 @@ def run_tool(script: str) -> str:
     return proc.stdout.strip()
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="companion-bench", description=__doc__.splitlines()[0])
     p.add_argument("--all", action="store_true", help="also run the MAVLink benchmarks (mock, companion)")
     p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"))
     p.add_argument("--json", action="store_true", help="print the in-process figures as one JSON object")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    return run("companion-bench", _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
     figures = {"inprocess": bench_inprocess(args.controller)}
     if args.json:
         print(json.dumps(figures))

@@ -20,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fly_mock import fly  # noqa: E402
+from companion.console import Parser, run as run_main  # noqa: E402
 
 
 def run(mock_args, companion_args, label):
@@ -40,10 +41,18 @@ def c_time_span(f) -> float:
     return t[-1] - t[0]
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="companion-bench-link", description=__doc__.splitlines()[0])
     p.add_argument("--skip-realtime", action="store_true", help="skip the 30 s real-time run")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    return run_main("companion-bench-link", _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
     f, sim, lat, cpu = run(["--lockstep"], [], "lockstep")
     print(f"lockstep paper mission: {sim:.1f} s simulated in {f.wall_time:.2f} s wall "
           f"(mock + companion start-up included) -> real-time factor {sim / f.wall_time:.1f}x")

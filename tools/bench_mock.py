@@ -18,6 +18,9 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from companion.console import Parser, number, run  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -132,11 +135,19 @@ def lockstep_rtf_raw(sim_seconds: float = 20.0, period: float = 0.01) -> tuple[f
         sock.close()
 
 
+def build_parser() -> argparse.ArgumentParser:
+    ap = Parser(prog="sitl-mock-bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--cpu-seconds", type=number(1.0, 3600.0, float, "s"), default=10.0)
+    ap.add_argument("--lockstep-seconds", type=number(1.0, 3600.0, float, "s"), default=20.0)
+    return ap
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cpu-seconds", type=float, default=10.0)
-    ap.add_argument("--lockstep-seconds", type=float, default=20.0)
-    args = ap.parse_args(argv)
+    return run("sitl-mock-bench", _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
     cpu = cpu_at_speed_1(args.cpu_seconds)
     print(f"sitl_mock --speed 1: CPU {cpu:.1f} % of one core (goal < 25 %)")
     rtf, cpu_ls = lockstep_rtf_raw(args.lockstep_seconds)

@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 from companion.cascade import CascadeConfig, RateLoop, torque_scale_of  # noqa: E402
+from companion.console import Parser, number, run, writable_dir  # noqa: E402
 from companion.controllers import CONTROLLERS, make_controller, model_mass  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.mrp import mrp_to_dcm  # noqa: E402
@@ -46,6 +47,7 @@ from sitl_mock.inprocess import fly  # noqa: E402
 from sitl_mock.plant import Plant  # noqa: E402
 from sitl_mock.vehicle import load_vehicle  # noqa: E402
 
+PROG = "companion-compare"
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
 # Controller label -> (controller name, config table).
 VARIANTS = {name: (name, None) for name in CONTROLLERS}
@@ -449,8 +451,15 @@ def without_traces(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if not k.startswith("trace_")} for r in rows]
 
 
-def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def _dask_address(text: str) -> str:
+    host, sep, port = text.removeprefix("tcp://").rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected a scheduler address tcp://HOST:PORT, got {text!r}")
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="in-process path only")
     p.add_argument("--sweep", action="store_true", help="also run the robustness sweeps")
@@ -458,25 +467,37 @@ def parse_args(argv):
     p.add_argument("--missions", default=",".join(MISSIONS), help="comma-separated mission names")
     p.add_argument("--controllers", default="msmc,cascade,geometric",
                    help=f"comma-separated, of {', '.join(VARIANTS)}")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
-    p.add_argument("--dask", metavar="ADDRESS", default=None, help="run the cases on a dask.distributed scheduler")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=number(1, 256, int), default=os.cpu_count() or 1,
+                   help="worker processes (default: cores)")
+    p.add_argument("--dask", metavar="ADDRESS", type=_dask_address, default=None,
+                   help="run the cases on a dask.distributed scheduler (tcp://HOST:PORT)")
+    p.add_argument("--seed", type=number(0, 2 ** 31 - 1, int), default=0)
     p.add_argument("--no-plots", action="store_true")
+    return p
+
+
+def parse_args(argv):
+    p = build_parser()
     args = p.parse_args(argv)
     args.missions = [m for m in args.missions.split(",") if m]
     args.controllers = [c for c in args.controllers.split(",") if c]
     unknown = [c for c in args.controllers if c not in VARIANTS]
     if unknown:
         p.error(f"unknown controller {unknown[0]!r} (known: {', '.join(VARIANTS)})")
-    if args.workers < 1:
-        p.error("--workers must be at least 1")
+    if not args.missions or not args.controllers:
+        p.error("--missions and --controllers need at least one name each")
+    for name in args.missions + [args.sweep_mission]:
+        load_mission(name)                   # a bad name or file: one line, before any work starts
     return args
 
 
 def main(argv=None) -> int:
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
     args = parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = writable_dir(args.out, "--out")
     paths = ("inprocess",) if args.quick else PATHS
     cases = comparison_cases(args.missions, args.controllers, paths, args.seed)
     n_compare = len(cases)

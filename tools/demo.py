@@ -18,16 +18,30 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
+sys.path.insert(0, str(ROOT))
+from companion.console import Parser, run, writable_dir  # noqa: E402
+from companion.mission import load_mission  # noqa: E402
+
+PROG = "companion-demo"
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--out", default="demo_output", help="output folder (default demo_output)")
     p.add_argument("--mission", default="paper_takeoff_hover_land", help="mission name or file")
     p.add_argument("--lockstep", action="store_true", help="run the simulator in lockstep instead of real time")
-    args = p.parse_args(argv)
-    out = Path(args.out)
-    (out / "logs").mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def main(argv=None) -> int:
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    out = writable_dir(args.out, "--out")
+    writable_dir(out / "logs", "--out")
+    load_mission(args.mission)                 # a bad mission: one line, before the simulator starts
     mock_args = ["--lockstep"] if args.lockstep else []
     with (out / "sitl_mock.log").open("w") as mock_log:
         mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", *mock_args], cwd=ROOT,

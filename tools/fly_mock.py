@@ -26,8 +26,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tools"))
 sys.path.insert(0, str(REPO))
+from companion.console import Parser, UsageError, number, run  # noqa: E402
 
 
+PROG = "companion-fly-mock"
 DISCARD_PORT = 9      # where a mock link sends until a client has spoken to it (nothing listens there)
 
 
@@ -161,18 +163,39 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     return Flight(comp.returncode, "".join(head) + out, err, mock_output, logs[-1] if logs else None, wall)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--mission", default="paper_takeoff_hover_land")
-    p.add_argument("--mock-args", default="--lockstep")
-    p.add_argument("--companion-args", default="")
-    p.add_argument("--from", dest="t_from", type=float, default=6.0, help="error window start, mission s")
+    p.add_argument("--mock-args", default="--lockstep", help="sitl-mock options, one string")
+    p.add_argument("--companion-args", default="", help="companion options, one string")
+    p.add_argument("--from", dest="t_from", type=number(0.0, 1e5, float, "s"), default=6.0,
+                   help="error window start, mission s")
     p.add_argument("--out", default=None)
     p.add_argument("--connect", default="udpin", choices=("udpin", "udpout"))
-    args = p.parse_args(argv)
-    f = fly(args.mission, shlex.split(args.mock_args), shlex.split(args.companion_args), connect=args.connect)
+    return p
+
+
+def main(argv=None) -> int:
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        mock_args, companion_args = shlex.split(args.mock_args), shlex.split(args.companion_args)
+    except ValueError as exc:
+        raise UsageError(f"--mock-args/--companion-args: {exc}") from None
+    from companion import cli
+    from companion.mission import load_mission
+    from sitl_mock.cli import build_parser as mock_parser
+    load_mission(args.mission)                 # bad input: one line here, before any process starts
+    mock_parser().parse_args(mock_args)
+    cli.build_parser().parse_args(["--connect", "udpin:127.0.0.1:0", *companion_args])
+    f = fly(args.mission, mock_args, companion_args, connect=args.connect)
     print(f.stdout[-3000:], f.stderr[-2000:])
     print(f"exit {f.returncode}, wall {f.wall_time:.1f} s, log {f.log_path}")
+    if f.returncode != 0:
+        return 1
     if f.log_path is not None:
         c = f.load_control(Path(args.out or tempfile.mkdtemp(prefix="csv_")))
         if not c or not np.any(c["t_mission"] >= args.t_from):

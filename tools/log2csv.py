@@ -15,7 +15,9 @@ received plus the tlog (wall) time since then.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import io
 import math
 import os
 import sys
@@ -26,10 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pymavlink import mavutil  # noqa: E402
 
+from companion.console import Parser, UsageError, existing_file, run, writable_dir  # noqa: E402
 from companion.flight import PHASES  # noqa: E402
 from companion.flightlog import (CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, CONTROL_INDEX,  # noqa: E402
                                  control_columns)
 
+PROG = "companion-log2csv"
 BOOT_USEC_LIMIT = 1e12   # time_usec below this is time since boot, above it unix time
 
 
@@ -117,15 +121,25 @@ def convert(log: str | Path, out: str | Path) -> dict[str, int]:
     return counts
 
 
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description="companion .tlog -> one CSV per message type + control.csv")
+    p.add_argument("log", help="a .tlog the companion wrote")
+    p.add_argument("--out", required=True, help="folder for the CSV files")
+    return p
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="companion .tlog -> one CSV per message type + control.csv")
-    p.add_argument("log")
-    p.add_argument("--out", required=True)
-    args = p.parse_args(argv)
-    if not Path(args.log).is_file():
-        print(f"log2csv: error: no such log {args.log}", file=sys.stderr)
-        return 2
-    counts = convert(args.log, args.out)
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    existing_file(args.log, "log")
+    writable_dir(args.out, "--out")
+    with contextlib.redirect_stdout(io.StringIO()):     # pymavlink prints a line per bad header
+        counts = convert(args.log, args.out)
+    if sum(counts.values()) == 0:
+        raise UsageError(f"{args.log}: no MAVLink messages in it; is it a .tlog?")
     print(f"{args.out}: control.csv {counts.pop('control.csv')} rows; "
           + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     return 0

@@ -22,6 +22,9 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from log2csv import convert  # noqa: E402
+from companion.console import Parser, UsageError, existing_file, run, writable_dir  # noqa: E402
+
+PROG = "companion-plot"
 
 
 def _columns(path: Path) -> dict:
@@ -52,7 +55,7 @@ def plot(log: str | Path, out: str | Path) -> list[Path]:
     convert(log, csv_dir)
     c = _columns(csv_dir / "control.csv")
     if not c:
-        raise SystemExit("plot_flight: the log has no control steps")
+        raise UsageError(f"{log}: the log has no control steps")
     t = c["time"]
     files = []
     spec = [("position.png", ("pos", "pos_d"), ("actual", "desired"), "Position (NED)", "m"),
@@ -88,14 +91,21 @@ def plot(log: str | Path, out: str | Path) -> list[Path]:
     return files
 
 
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description="PNG figures of a companion flight log")
+    p.add_argument("log", help="a .tlog the companion wrote")
+    p.add_argument("--out", required=True, help="folder for the figures")
+    return p
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="PNG figures of a companion flight log")
-    p.add_argument("log")
-    p.add_argument("--out", required=True)
-    args = p.parse_args(argv)
-    if not Path(args.log).is_file():
-        print(f"plot_flight: error: no such log {args.log}", file=sys.stderr)
-        return 2
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    existing_file(args.log, "log")
+    writable_dir(args.out, "--out")
     for f in plot(args.log, args.out):
         print(f)
     return 0

@@ -16,13 +16,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from companion.config import ConfigError  # noqa: E402
+from companion.console import Parser, number, run, writable_dir  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.controllers import make_controller as build_controller  # noqa: E402
 from sitl_mock.disturbance import MODELS, Disturbance  # noqa: E402
 from sitl_mock.inprocess import FlightRecord, fly  # noqa: E402
 from sitl_mock.plant import Plant  # noqa: E402
 from sitl_mock.vehicle import load_vehicle  # noqa: E402
+
+PROG = "companion-simulate"
 
 
 def make_controller(name: str, config_path, vehicle, mass_error: float, inertia_error: float,
@@ -147,54 +149,53 @@ def summary_text(name: str, m: dict) -> str:
             f"{m['sim_time_s']:.1f} s simulated in {m['wall_time_s']:.2f} s")
 
 
-def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--mission", default="paper_takeoff_hover_land", help="mission file or name")
     p.add_argument("--vehicle", default="default", help="vehicle file or preset name")
     p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"))
     p.add_argument("--config", default=None, help="controller gains (default config/controller.toml)")
-    p.add_argument("--controller-rate", type=float, default=250.0, help="Hz (default 250)")
-    p.add_argument("--plant-rate", type=float, default=1000.0, help="Hz (default 1000)")
+    p.add_argument("--controller-rate", type=number(1.0, 5000.0, float, "Hz"), default=250.0,
+                   help="Hz (default 250)")
+    p.add_argument("--plant-rate", type=number(1.0, 100000.0, float, "Hz"), default=1000.0,
+                   help="Hz, at least the controller rate (default 1000)")
     p.add_argument("--disturbance", default="paper", choices=MODELS)
-    p.add_argument("--disturbance-scale", type=float, default=1.0)
-    p.add_argument("--seed", type=int, default=0, help="seed of random gusts")
-    p.add_argument("--mass-error", type=float, default=-0.2, help="m_hat(0)/m - 1 (default -0.2)")
-    p.add_argument("--inertia-error", type=float, default=-0.2, help="xi_hat(0)/xi - 1 (default -0.2)")
-    p.add_argument("--duration", type=float, default=None, help="s (default: the mission's)")
+    p.add_argument("--disturbance-scale", type=number(0.0, 1000.0), default=1.0)
+    p.add_argument("--seed", type=number(0, 2 ** 31 - 1, int), default=0, help="seed of random gusts")
+    p.add_argument("--mass-error", type=number(-0.9, 5.0), default=-0.2, help="m_hat(0)/m - 1 (default -0.2)")
+    p.add_argument("--inertia-error", type=number(-0.9, 5.0), default=-0.2, help="xi_hat(0)/xi - 1 (default -0.2)")
+    p.add_argument("--duration", type=number(0.001, 3600.0, float, "s"), default=None,
+                   help="s (default: the mission's)")
     p.add_argument("--out", default="out/simulate", help="output folder")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--json", action="store_true", help="print one JSON object with the figures")
+    return p
+
+
+def parse_args(argv):
+    p = build_parser()
     args = p.parse_args(argv)
-    if not 1.0 <= args.controller_rate <= 5000.0:
-        p.error("--controller-rate must be in [1, 5000] Hz")
-    if not args.controller_rate <= args.plant_rate <= 100000.0:
+    if args.plant_rate < args.controller_rate:
         p.error("--plant-rate must be in [controller rate, 100000] Hz")
-    if not -0.9 <= args.mass_error <= 5.0 or not -0.9 <= args.inertia_error <= 5.0:
-        p.error("--mass-error and --inertia-error must be in [-0.9, 5]")
-    if not 0.0 <= args.disturbance_scale <= 1000.0:
-        p.error("--disturbance-scale must be in [0, 1000]")
-    if args.duration is not None and not 0.0 < args.duration <= 3600.0:
-        p.error("--duration must be in (0, 3600] s")
     return args
 
 
 def main(argv=None) -> int:
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
     args = parse_args(argv)
-    try:
-        mission = load_mission(args.mission)
-        vehicle = load_vehicle(args.vehicle)
-        controller = make_controller(args.controller, args.config, vehicle, args.mass_error, args.inertia_error)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    mission = load_mission(args.mission)
+    vehicle = load_vehicle(args.vehicle)
+    controller = make_controller(args.controller, args.config, vehicle, args.mass_error, args.inertia_error)
+    out = writable_dir(args.out, "--out")
     plant = Plant(vehicle, Disturbance(args.disturbance, scale=args.disturbance_scale, seed=args.seed,
                                        duration=mission.duration + 10.0))
     rec = fly(mission, controller, plant, controller_rate=args.controller_rate,
               plant_rate=args.plant_rate, duration=args.duration)
     metrics = rec.metrics(metrics_window(mission))
     metrics.update(mission=mission.name, controller=args.controller)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     write_csv(rec, out / "flight.csv")
     (out / "summary.json").write_text(json.dumps(metrics, indent=2) + "\n")
     if not args.no_plots:

@@ -1,0 +1,91 @@
+"""Command-line plumbing of every program (companion, sitl-mock, the tools): one-line errors, exit codes,
+checked numbers. No input gives a traceback: ``run`` turns any exception into one line on stderr."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Callable
+
+from companion.config import ConfigError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+class UsageError(ValueError):
+    """A bad value found after parsing (exit 2)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line on stderr and exit 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def number(lo: float, hi: float, kind=float, unit: str = ""):
+    """An argparse type: a finite ``kind`` in [lo, hi]."""
+    what = "whole number" if kind is int else "number"
+    suffix = f" {unit}" if unit else ""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {what} in [{lo:g}, {hi:g}]{suffix}, got {text!r}") from None
+        if not math.isfinite(value) or not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo:g}, {hi:g}]{suffix}, got {text!r}")
+        return value
+    return parse
+
+
+def one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def run(prog: str, main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
+    """``main(argv)`` with every failure as one line on stderr: exit 2 for bad input, 1 otherwise."""
+    try:
+        return main(argv)
+    except (ConfigError, UsageError) as exc:
+        print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as exc:
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"{prog}: error: {where}{one_line(exc.strerror or exc)}", file=sys.stderr)
+        return EXIT_FAILED
+    except Exception as exc:  # never a traceback for the user
+        print(f"{prog}: error: {type(exc).__name__}: {one_line(exc)}", file=sys.stderr)
+        return EXIT_FAILED
+
+
+def existing_file(text: str, what: str):
+    """``text`` as a Path of an existing file, else a UsageError naming ``what``."""
+    from pathlib import Path
+    try:
+        found = Path(text).is_file()
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"{what} {text[:80]!r}: {getattr(exc, 'strerror', None) or exc}") from None
+    if not found:
+        raise UsageError(f"no such {what} {text[:200]!r}")
+    return Path(text)
+
+
+def writable_dir(path, option: str):
+    """Create ``path`` if needed; a UsageError naming ``option`` if it cannot hold files."""
+    from pathlib import Path
+    if not str(path).strip():
+        raise UsageError(f"{option}: expected a folder name, got {str(path)!r}")
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write_test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"{option} {str(path)[:80]!r}: cannot write there ({exc.strerror or exc})") from None
+    return path
