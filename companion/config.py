@@ -9,6 +9,7 @@ allowed range.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import tomllib
 import types
@@ -16,7 +17,17 @@ import typing
 from pathlib import Path
 from typing import Any
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+
+
+def _shipped_folder() -> Path:
+    """The shipped TOML files: package data ``companion.defaults`` (the checkout's config/ folder)."""
+    try:
+        return Path(str(importlib.resources.files("companion.defaults")))
+    except ModuleNotFoundError:             # a checkout on sys.path without an install
+        return Path(__file__).resolve().parent.parent / "config"
+
+
+CONFIG_DIR = _shipped_folder()
 
 
 class ConfigError(ValueError):
