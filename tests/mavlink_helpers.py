@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import os
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -23,9 +22,7 @@ from pathlib import Path
 from pymavlink import mavutil
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
-
-from fly_mock import start_mock_process, stop_process  # noqa: E402  (one home for starting the mock)
+from companion.tools.fly_mock import start_mock_process, stop_process  # noqa: E402  (one home for starting the mock)
 from companion.px4 import Mode, split_custom_mode as px4_main_mode  # noqa: E402,F401
 from pymavlink.dialects.v20.common import (MAV_RESULT_ACCEPTED as ACCEPTED, MAV_RESULT_DENIED as DENIED,  # noqa: E402,F401
                                            MAV_RESULT_FAILED as FAILED,

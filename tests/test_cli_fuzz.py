@@ -6,13 +6,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
 
 # Relative paths only, run from a fresh folder: an option that writes must never reach a system file.
 HOSTILE = ["", " ", "nan", "inf", "-inf", "-1", "0", "1e309", "99999999999999999999", "abc", "1,2,3", "☃",
@@ -72,7 +70,7 @@ def hostile_files(tmp_path, monkeypatch):
 
 def _programs(tmp: Path):
     from companion import cli
-    import compare, demo, bench, bench_mock, fly_mock, log2csv, simulate
+    from companion.tools import bench, bench_mock, compare, demo, fly_mock, log2csv, simulate
     from sitl_mock import cli as mock_cli
     garbage = str(tmp / "garbage.bin")
     fast = tmp / "fast.toml"

@@ -9,9 +9,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tools"))
-
-import compare  # noqa: E402
+from companion.tools import compare  # noqa: E402
 
 QUICK = ["--quick", "--missions", "paper_takeoff_hover_land,paper_stabilize", "--no-plots"]
 

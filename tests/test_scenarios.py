@@ -15,8 +15,7 @@ from sitl_mock.plant import Plant
 from sitl_mock.vehicle import load_vehicle
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tools"))
-from simulate import make_controller, metrics_window  # noqa: E402
+from companion.tools.simulate import make_controller, metrics_window  # noqa: E402
 
 VEHICLE = load_vehicle("default")
 

@@ -19,14 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tools"))
 
 from companion.console import Parser, run  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.state import Reference, VehicleState  # noqa: E402
-from simulate import make_controller  # noqa: E402
+from companion.tools.simulate import make_controller  # noqa: E402
 from sitl_mock.disturbance import Disturbance  # noqa: E402
 from sitl_mock.inprocess import fly  # noqa: E402
 from sitl_mock.plant import Plant  # noqa: E402
@@ -86,8 +83,8 @@ def show(figures: dict) -> None:
 
 def run_tool(script: str) -> str:
     """The printed figures of another benchmark script of tools/."""
-    proc = subprocess.run([sys.executable, str(ROOT / "tools" / script)], capture_output=True, text=True,
-                          timeout=1800, cwd=ROOT)
+    proc = subprocess.run([sys.executable, "-m", f"companion.tools.{script.removesuffix('.py')}"],
+                          capture_output=True, text=True, timeout=1800)
     if proc.returncode != 0:
         tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
         return f"{script} failed: {tail}"

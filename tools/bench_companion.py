@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fly_mock import fly  # noqa: E402
-from companion.console import Parser, run as run_main  # noqa: E402
+from companion.console import Parser, run as run_main
+from companion.tools.fly_mock import fly
 
 
 def run(mock_args, companion_args, label):

@@ -18,8 +18,7 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from companion.console import Parser, number, run  # noqa: E402
+from companion.console import Parser, number, run
 
 REPO = Path(__file__).resolve().parent.parent
 CLK_TCK = os.sysconf("SC_CLK_TCK")

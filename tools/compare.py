@@ -30,18 +30,16 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tools"))
 
 from companion.cascade import CascadeConfig, RateLoop, torque_scale_of  # noqa: E402
+from companion.config import CONFIG_DIR  # noqa: E402
 from companion.console import Parser, number, run, writable_dir  # noqa: E402
 from companion.controllers import CONTROLLERS, make_controller, model_mass  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.mrp import mrp_to_dcm  # noqa: E402
 from companion.msmc import ControlOutput  # noqa: E402
 from companion.predictor import StatePredictor  # noqa: E402
-from simulate import metrics_window  # noqa: E402
+from companion.tools.simulate import metrics_window  # noqa: E402
 from sitl_mock.disturbance import Disturbance  # noqa: E402
 from sitl_mock.inprocess import fly  # noqa: E402
 from sitl_mock.plant import Plant  # noqa: E402
@@ -233,7 +231,7 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     import tempfile
 
     from companion.mrp import mrp_relative
-    from fly_mock import fly
+    from companion.tools.fly_mock import fly
 
     vehicle = load_vehicle("default")
     mass = vehicle.mass * (1.0 + case.mass_error)
@@ -241,7 +239,7 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     with tempfile.TemporaryDirectory(prefix="compare_mavlink_") as tmp:
         tmp = Path(tmp)
         cfg = tmp / "companion.toml"
-        cfg.write_text((ROOT / "config" / "companion.toml").read_text()
+        cfg.write_text((CONFIG_DIR / "companion.toml").read_text()
                        + f"\n[msmc]\nmass_initial = {mass!r}\ninertia_initial = {inertia!r}\n")
         mock_args = ["--lockstep", "--lockstep-period", repr(1.0 / MAVLINK_RATE_HZ), "--latency", repr(case.latency_s),
                      "--disturbance", case.disturbance, "--seed", str(case.seed)]
@@ -323,10 +321,8 @@ def run_all(cases: list[Case], workers: int, dask_address: str | None = None) ->
     """Results in the order of ``cases``, from worker processes or a dask.distributed cluster."""
     if dask_address:
         from distributed import Client
+        from companion.tools import compare       # by its package name, so that workers can import it
         with Client(dask_address) as client:
-            for module in ("tools/simulate.py", "tools/compare.py"):
-                client.upload_file(str(ROOT / module))
-            import compare
             return client.gather(client.map(compare.run_case, cases, pure=False))
     if workers <= 1 or len(cases) <= 1:
         return [run_case(c) for c in cases]

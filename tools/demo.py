@@ -17,10 +17,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tools"))
-sys.path.insert(0, str(ROOT))
-from companion.console import Parser, run, writable_dir  # noqa: E402
-from companion.mission import load_mission  # noqa: E402
+from companion.console import Parser, run, writable_dir
+from companion.mission import load_mission
 
 PROG = "companion-demo"
 
@@ -65,8 +63,8 @@ def _main(argv) -> int:
     if not logs:
         print("demo: the companion left no log", file=sys.stderr)
         return 1
-    from log2csv import convert
-    from plot_flight import plot
+    from companion.tools.log2csv import convert
+    from companion.tools.plot_flight import plot
     counts = convert(logs[-1], out / "csv")
     figures = plot(logs[-1], out / "plots")
     print(f"demo: companion exit code {code}; log {logs[-1]}")

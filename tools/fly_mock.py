@@ -24,9 +24,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
-sys.path.insert(0, str(REPO))
-from companion.console import Parser, UsageError, number, run  # noqa: E402
+from companion.console import Parser, UsageError, number, run
 
 
 PROG = "companion-fly-mock"
@@ -81,7 +79,7 @@ class Flight:
     def load_control(self, out_dir: Path) -> dict:
         """control.csv of the flight's log as arrays by column (phase_name as strings)."""
         import csv
-        from log2csv import convert
+        from companion.tools.log2csv import convert
         convert(self.log_path, out_dir)
         rows = list(csv.DictReader((out_dir / "control.csv").open()))
         cols = {}

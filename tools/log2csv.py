@@ -24,7 +24,6 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pymavlink import mavutil  # noqa: E402
 

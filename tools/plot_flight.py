@@ -20,8 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from log2csv import convert  # noqa: E402
+from companion.tools.log2csv import convert  # noqa: E402
 from companion.console import Parser, UsageError, existing_file, run, writable_dir  # noqa: E402
 
 PROG = "companion-plot"

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companion.console import Parser, number, run, writable_dir  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
