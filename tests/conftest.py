@@ -6,9 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from mavlink_helpers import start_mock  # puts tools/ on the path
-
-from fly_mock import companion_config  # noqa: E402
+from companion.tools.fly_mock import companion_config
+from mavlink_helpers import start_mock
 
 REPO = Path(__file__).resolve().parent.parent
 

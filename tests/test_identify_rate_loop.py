@@ -1,14 +1,12 @@
 """tools/identify_rate_loop.py recovers a first-order rate loop and its delay from sampled data."""
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 
-from identify_rate_loop import RateLog, fit, simulate  # noqa: E402
+from companion.tools.identify_rate_loop import RateLog, fit, simulate
 
 
 def synthetic_log(tau: float, delay: float, noise: float, seed: int = 0) -> RateLog:

@@ -34,12 +34,11 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
 
-import px4_sitl  # noqa: E402
-from flight_metrics import (FlightLog, arm_offset, estimate_lag, flight_figures, ground_level,  # noqa: E402
+from companion.tools import px4_sitl  # noqa: E402
+from companion.tools.flight_metrics import (FlightLog, arm_offset, estimate_lag, flight_figures, ground_level,  # noqa: E402
                             interpolate, read_tlog, settled_window)
-from px4_flight import POSCTL_MAIN_MODE, FlightSpec, fly_many  # noqa: E402
+from companion.tools.px4_flight import POSCTL_MAIN_MODE, FlightSpec, fly_many  # noqa: E402
 
 pytestmark = pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_sitl.missing_reason())
 

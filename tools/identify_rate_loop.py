@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Identify PX4's closed body-rate loop from a companion flight log: first-order lag plus delay.
 
-    python tools/identify_rate_loop.py LOG.tlog [--axes roll,pitch] [--phases takeoff,mission,landing]
+    companion-identify-rate-loop LOG.tlog [--axes roll,pitch] [--from S] [--to S]
 
 Fits omega(t) = response of omega_dot = (omega_sp(t - T) - omega) / tau to the body-rate
 setpoints the companion sent (SET_ATTITUDE_TARGET, stamped with the autopilot time of the
@@ -15,19 +15,20 @@ little rate excitation (a calm hover) gives a poorly determined fit; the tool sa
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from scipy.optimize import minimize  # noqa: E402
 from scipy.signal import lfilter  # noqa: E402
+
+from companion.console import Parser, UsageError, existing_file, number, run  # noqa: E402
+
+PROG = "companion-identify-rate-loop"
 
 AXES = {"roll": 0, "pitch": 1, "yaw": 2}
 GRID_DT = 0.001
@@ -68,7 +69,7 @@ def read_log(path: Path) -> RateLog:
                 sent = pending.pop(msg.ts1)
                 sync.append((wall - sent, msg.tc1 * 1e-9 - 0.5 * (wall + sent), 0.5 * (wall + sent)))
     if not sp or not meas:
-        raise SystemExit(f"identify_rate_loop: error: {path}: no body-rate setpoints or no ODOMETRY in the log")
+        raise UsageError(f"{path}: no body-rate setpoints or no ODOMETRY in the log; is it a companion .tlog?")
     sp_a, meas_a = np.array(sp), np.array(meas)
     order = np.argsort(meas_a[:, 0], kind="stable")
     meas_a, odo_wall = meas_a[order], np.array(odo_wall)[order]
@@ -97,7 +98,7 @@ def fit(log: RateLog, axes: list[int], t_from: float, t_to: float) -> dict:
     sel = (log.t >= t_from) & (log.t <= t_to)
     t_out = log.t[sel]
     if t_out.size < 50:
-        raise SystemExit("identify_rate_loop: error: fewer than 50 rate samples in the window")
+        raise UsageError("fewer than 50 rate samples in the window")
     t_grid = np.arange(t_out[0] - 0.2, t_out[-1], GRID_DT)
     data = []
     for ax in axes:
@@ -121,23 +122,26 @@ def fit(log: RateLog, axes: list[int], t_from: float, t_to: float) -> dict:
     return {"tau": tau, "delay": delay, "explained": explained, "excitation": excitation, "samples": int(t_out.size)}
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="identify_rate_loop", description=__doc__.splitlines()[0])
-    p.add_argument("log", type=Path, help="companion .tlog")
+def build_parser() -> Parser:
+    p = Parser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("log", help="companion .tlog")
     p.add_argument("--axes", default="roll,pitch", help="comma-separated of roll, pitch, yaw (default roll,pitch)")
-    p.add_argument("--from", dest="t_from", type=float, default=-np.inf, help="window start, autopilot s")
-    p.add_argument("--to", dest="t_to", type=float, default=np.inf, help="window end, autopilot s")
-    args = p.parse_args(argv)
-    try:
-        axes = [AXES[a.strip()] for a in args.axes.split(",") if a.strip()]
-    except KeyError as exc:
-        p.error(f"--axes: unknown axis {exc}, expected roll, pitch or yaw")
-    if not args.log.is_file():
-        p.error(f"{args.log}: no such file")
-    log = read_log(args.log)
+    p.add_argument("--from", dest="t_from", type=number(0.0, 1e7, unit="s"), default=0.0,
+                   help="window start, autopilot s")
+    p.add_argument("--to", dest="t_to", type=number(0.0, 1e7, unit="s"), default=1e7, help="window end, autopilot s")
+    return p
+
+
+def _main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    names = [a.strip() for a in args.axes.split(",") if a.strip()]
+    if not names or any(a not in AXES for a in names):
+        raise UsageError(f"--axes: expected roll, pitch or yaw separated by commas, got {args.axes[:40]!r}")
+    log = read_log(existing_file(args.log, "log"))
     first_sp = float(log.sp_t[0])
-    r = fit(log, axes, max(args.t_from, first_sp), args.t_to)
-    print(f"rate loop of {args.log.name} ({r['samples']} samples, setpoint excitation {r['excitation']:.3f} rad/s RMS):")
+    r = fit(log, [AXES[a] for a in names], max(args.t_from, first_sp), args.t_to)
+    name = Path(args.log).name
+    print(f"rate loop of {name} ({r['samples']} samples, setpoint excitation {r['excitation']:.3f} rad/s RMS):")
     print(f"  time constant tau = {r['tau'] * 1e3:.1f} ms, delay from sample to effect T = {r['delay'] * 1e3:.1f} ms, "
           f"variance explained {100 * r['explained']:.0f} %")
     if log.ages.size:
@@ -153,5 +157,9 @@ def main(argv=None) -> int:
     return 0
 
 
+def main(argv=None) -> int:
+    return run(PROG, _main, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -24,11 +24,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tools"))
 
-import px4_sitl  # noqa: E402
-from flight_metrics import flight_figures, read_tlog  # noqa: E402
-from px4_flight import PLANNED_SETUPS, SETUPS, FlightSpec, fly_many, make_setup  # noqa: E402
+from companion.tools import px4_sitl  # noqa: E402
+from companion.tools.flight_metrics import flight_figures, read_tlog  # noqa: E402
+from companion.tools.px4_flight import PLANNED_SETUPS, SETUPS, FlightSpec, fly_many, make_setup  # noqa: E402
 
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
 FLYERS = ("msmc", "cascade", "geometric", "px4_position")

@@ -34,9 +34,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
 
-from px4_sitl import Px4Sitl, TruthRecorder, TruthTrace, start_px4  # noqa: E402
+from companion.tools.px4_sitl import Px4Sitl, TruthRecorder, TruthTrace, start_px4  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
