@@ -30,7 +30,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from companion.flight import PHASE_CODES  # noqa: E402
+from companion.flight import Phase  # noqa: E402
 from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, CONTROL_INDEX  # noqa: E402
 
 ARM_WINDOW_S = 1.0          # s before arming over which truth is matched to the estimate
@@ -71,7 +71,7 @@ class FlightLog:
 
     def phase_window(self, *phases: str) -> tuple[float, float] | None:
         """(first, last) wall time of control records in any of ``phases``."""
-        codes = [PHASE_CODES[p] for p in phases]
+        codes = [Phase(p).code for p in phases]
         idx = np.nonzero(np.isin(self.phase, codes))[0]
         return (float(self.ctl_wall[idx[0]]), float(self.ctl_wall[idx[-1]])) if idx.size else None
 
