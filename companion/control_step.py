@@ -141,6 +141,11 @@ class ControlStep:
         reported = self.status.thrust_setpoint
         self.last_thrust = (reported if math.isfinite(reported)
                             else self.cfg.thrust_model.to_normalised(self.model_mass() * GRAVITY))
+        self._track(state, ref, flight)
+        return self.last_thrust, sent
+
+    def _track(self, state: VehicleState, ref, flight: FlightSequence) -> None:
+        """The position error of this step into the statistics, the reference into the record."""
         err = state.position - ref.position
         self.last_error = float(np.sqrt(err @ err))
         self.stats.add(flight.phase, self.last_error)
@@ -148,7 +153,6 @@ class ControlStep:
         rec.set("pos_d", ref.position)
         rec.set("vel_d", ref.velocity)
         rec.set("yaw_d", ref.yaw)
-        return self.last_thrust, sent
 
     def _control(self, t: float, state: VehicleState, flight: FlightSequence) -> float:
         """The controller's setpoint into ``omega_c``; returns the normalised thrust."""
@@ -169,17 +173,11 @@ class ControlStep:
         self.predictor.record(t_effect, omega_c, self.cfg.thrust_model.to_newton(thrust))
         self.saturated = raw >= lim.thrust_max or bool(np.any(np.abs(out.omega_c) > self.rate_max))
         self.last_thrust = thrust
-        sig = out.signals
-        err = state.position - ref.position
-        self.last_error = float(np.sqrt(err @ err))
-        self.stats.add(flight.phase, self.last_error)
+        self._track(state, ref, flight)
         rec = self.record
-        rec.set("pos_d", ref.position)
-        rec.set("vel_d", ref.velocity)
         rec.set("horizon_ms", horizon * 1e3)
         for name in ("sigma_d", "s1", "s2", "s3", "s4", "m_hat", "xi_hat", "omega_d", "d_hat", "kv_hat"):
-            rec.set(name, sig.get(name, math.nan))
+            rec.set(name, out.signals.get(name, math.nan))
         rec.set("T_d", out.thrust)
-        rec.set("yaw_d", ref.yaw)
         rec.set("saturated", float(self.saturated))
         return thrust
