@@ -3,13 +3,16 @@
     px4 = start_px4()                      # a fresh PX4 on a free instance; px4.connect for the companion
     with TruthRecorder(px4) as truth:      # HIL_STATE_QUATERNION from SIH's display link, stamped on receipt
         ...fly...
+    px4.restart()                          # a reboot: stop and boot again in the same workdir and instance
     px4.stop()
 
 The PX4 build is found through ``PX4_SITL`` (the path of a ``px4-sitl`` script, see
 ``../shared/px4-sitl/README.md``), else ``../shared/px4-sitl/px4-sitl`` beside the checkout.
-Instance N uses PX4's ports: onboard link 14580+N -> 14540+N, GCS link 18570+N -> 14550,
-SIH display 19450+N -> 19410+N, system id N+1. Instances are reserved with a lock file, so
-concurrent processes never pick the same one.
+Instance N uses PX4's ports (``etc/init.d-posix/px4-rc.mavlink``): onboard link 14580+N -> 14540+N
+(-> 14549 for every N above 9), GCS link 18570+N -> 14550, onboard payload link 14280+N -> 14030+N,
+SIH display 19450+N -> 19410+N, system id N+1. Each PX4 UDP link sends to the first address it
+hears from, so ``Px4Sitl.connect`` talks first (udpout). Instances are reserved with a lock file,
+so concurrent processes never pick the same one.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -52,14 +56,21 @@ def missing_reason() -> str:
 
 
 def instance_ports(instance: int) -> dict[str, int]:
-    """PX4's UDP ports of SITL instance ``instance`` (px4-rc.mavlink, SIH display)."""
-    return {"onboard_local": 14580 + instance, "onboard_remote": 14540 + instance,
-            "gcs_local": 18570 + instance, "display_local": 19450 + instance,
-            "display_remote": 19410 + instance}
+    """PX4's UDP ports of SITL instance ``instance`` (px4-rc.mavlink, SIH display).
+
+    ``onboard_remote`` is where PX4 sends until it hears from someone: 14540+N, but 14549 for
+    every instance above 9 (px4-rc.mavlink), so above 9 only a client that talks first gets it.
+    """
+    return {"onboard_local": 14580 + instance, "onboard_remote": 14540 + instance if instance <= 9 else 14549,
+            "gcs_local": 18570 + instance, "payload_local": 14280 + instance,
+            "display_local": 19450 + instance, "display_remote": 19410 + instance}
 
 
 def _ports_free(instance: int) -> bool:
-    for port in instance_ports(instance).values():
+    ports = instance_ports(instance)
+    if instance > 9:
+        del ports["onboard_remote"]   # shared by every instance above 9; nobody binds it here
+    for port in ports.values():
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.bind(("0.0.0.0", port))
@@ -95,6 +106,7 @@ class Px4Sitl:
     workdir: Path
     script: Path
     speed: float = 1.0
+    model: str = "sihsim_quadx"
     _lock: object = field(default=None, repr=False)
 
     @property
@@ -107,8 +119,13 @@ class Px4Sitl:
 
     @property
     def connect(self) -> str:
-        """The companion's connection string for PX4's onboard link."""
-        return f"udpin:127.0.0.1:{self.ports['onboard_remote']}"
+        """The companion's connection string for PX4's onboard link.
+
+        udpout to PX4's port: the companion's first heartbeat makes PX4 send the link's traffic
+        to the companion's socket (PX4 latches a UDP link onto the first sender), whatever
+        ``onboard_remote`` is.
+        """
+        return f"udpout:127.0.0.1:{self.ports['onboard_local']}"
 
     @property
     def log_text(self) -> str:
@@ -126,13 +143,28 @@ class Px4Sitl:
 
     def stop(self) -> None:
         """Stop PX4 (SIGTERM, then SIGKILL) and release the instance; the workdir stays."""
+        self._kill()
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    def _kill(self) -> None:
         if self.pid:
             subprocess.run([str(self.script), "stop", str(self.pid)], check=False,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             self.pid = 0
-        if self._lock is not None:
-            self._lock.close()
-            self._lock = None
+
+    def restart(self, timeout: float = 60.0) -> None:
+        """Reboot: stop PX4 and boot it again in the same workdir and instance, which stays reserved.
+
+        PX4 reads ``parameters.bson`` of the workdir at boot, so saved parameters survive; the
+        previous boot's log moves to ``px4.log.1``.
+        """
+        self._kill()
+        log = self.workdir / "px4.log"
+        if log.exists():
+            log.replace(self.workdir / "px4.log.1")
+        self.pid = _boot(self.script, self.instance, self.workdir, self.speed, self.model, timeout)[0]
 
 
 def start_px4(instance: int | None = None, workdir: Path | None = None, speed: float | None = None,
@@ -144,24 +176,32 @@ def start_px4(instance: int | None = None, workdir: Path | None = None, speed: f
     lock = None
     if instance is None:
         instance, lock = reserve_instance()
+    try:
+        pid, work = _boot(script, instance, workdir, float(speed or 1.0), model, timeout)
+    except RuntimeError:
+        if lock is not None:
+            lock.close()
+        raise
+    return Px4Sitl(instance, pid, work, script, float(speed or 1.0), model, lock)
+
+
+def _boot(script: Path, instance: int, workdir: Path | None, speed: float, model: str,
+          timeout: float) -> tuple[int, Path]:
+    """(pid, workdir) of a PX4 booted by ``px4-sitl start``; RuntimeError with one line if it fails."""
     cmd = [str(script), "start", "-i", str(instance), "-m", model]
     if workdir is not None:
         cmd += ["-w", str(workdir)]
-    if speed is not None and speed != 1.0:
+    if speed != 1.0:
         cmd += ["-s", repr(float(speed))]
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     except subprocess.TimeoutExpired:
-        if lock is not None:
-            lock.close()
         raise RuntimeError(f"PX4 SITL instance {instance} did not boot within {timeout:g} s") from None
     if done.returncode != 0 or not done.stdout.strip():
-        if lock is not None:
-            lock.close()
         raise RuntimeError(f"PX4 SITL instance {instance} failed to start: "
                            f"{(done.stderr or done.stdout).strip().splitlines()[-1:] or '?'}")
     pid, work = done.stdout.split()[:2]
-    return Px4Sitl(instance, int(pid), Path(work), script, float(speed or 1.0), lock)
+    return int(pid), Path(work)
 
 
 def geodetic_to_ned(lat_deg, lon_deg, alt_m, lat0_deg: float, lon0_deg: float, alt0_m: float) -> np.ndarray:
@@ -196,15 +236,71 @@ class TruthTrace:
         return self.time.size
 
 
-class TruthRecorder:
-    """Records SIH's HIL_STATE_QUATERNION (25 Hz, ``time_usec`` 0) on the display port, in a thread."""
+class TruthSample(NamedTuple):
+    """One HIL_STATE_QUATERNION of SIH: wall time of receipt [unix s], WGS-84 latitude and longitude
+    [deg] (1e-7 deg resolution: 1.1 cm north), altitude [m AMSL], NED velocity [m/s] (1 cm/s
+    resolution), attitude quaternion w-x-y-z (body FRD -> NED), body rates [rad/s]."""
 
-    def __init__(self, px4_or_port, host: str = "127.0.0.1"):
+    time: float
+    lat: float
+    lon: float
+    alt: float
+    vn: float
+    ve: float
+    vd: float
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+    p: float
+    q: float
+    r: float
+
+
+class _SocketWriter:
+    """File-like ``write`` that sends each MAVLink packet as one datagram to ``address``."""
+
+    def __init__(self, sock: socket.socket, address: tuple[str, int]):
+        self.sock, self.address = sock, address
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.address)
+        except OSError:
+            pass
+
+
+class TruthRecorder:
+    """Records SIH's HIL_STATE_QUATERNION (``time_usec`` 0) on the display port, in a thread.
+
+    PX4 streams it at 25 Hz. ``rate_hz`` (with a ``Px4Sitl``) asks PX4 for another rate with
+    SET_MESSAGE_INTERVAL on the display link, sent from the recorder's own socket before
+    anything else, which also keeps the link's traffic on that socket (PX4 latches a UDP link
+    onto the first sender). ``on_sample(TruthSample)`` is called in the recorder's thread for
+    every sample, as it arrives.
+    """
+
+    RATE_RETRY_S = 0.5
+
+    def __init__(self, px4_or_port, host: str = "127.0.0.1", rate_hz: float | None = None,
+                 on_sample: Callable[[TruthSample], None] | None = None):
         port = px4_or_port if isinstance(px4_or_port, int) else px4_or_port.ports["display_remote"]
+        if rate_hz is not None and isinstance(px4_or_port, int):
+            raise ValueError("rate_hz needs the Px4Sitl (its system id and display port), not a port number")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
-        self.sock.settimeout(0.2)
-        self._rows: list[tuple] = []
+        self.sock.settimeout(0.05)
+        self.on_sample = on_sample
+        self.callback_errors = 0
+        self.rate_hz = rate_hz
+        self.rate_result: int | None = None          # MAV_RESULT of the rate request, once acked
+        self._rate_acked = threading.Event()
+        self._encoder = None
+        if rate_hz is not None:
+            writer = _SocketWriter(self.sock, ("127.0.0.1", px4_or_port.ports["display_local"]))
+            self._encoder = mavlink2.MAVLink(writer, srcSystem=255, srcComponent=190)
+            self._target = px4_or_port.sysid
+        self._rows: list[TruthSample] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sih-truth-{port}", daemon=True)
 
@@ -216,6 +312,7 @@ class TruthRecorder:
         self.stop()
 
     def start(self) -> None:
+        self._request_rate()
         self._thread.start()
 
     def stop(self) -> None:
@@ -224,10 +321,24 @@ class TruthRecorder:
             self._thread.join(2.0)
         self.sock.close()
 
+    def wait_rate(self, timeout: float = 5.0) -> bool:
+        """True once PX4 has accepted the ``rate_hz`` request (False on timeout or refusal)."""
+        return self._rate_acked.wait(timeout) and self.rate_result == mavlink2.MAV_RESULT_ACCEPTED
+
+    def _request_rate(self) -> None:
+        if self._encoder is not None:
+            self._encoder.command_long_send(self._target, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                            mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 1e6 / self.rate_hz,
+                                            0, 0, 0, 0, 0)
+
     def _run(self) -> None:
         mav = mavlink2.MAVLink(None)
         mav.robust_parsing = True
+        next_request = time.monotonic() + self.RATE_RETRY_S
         while not self._stop.is_set():
+            if self._encoder is not None and not self._rate_acked.is_set() and time.monotonic() > next_request:
+                self._request_rate()
+                next_request = time.monotonic() + self.RATE_RETRY_S
             try:
                 data = self.sock.recv(4096)
             except socket.timeout:
@@ -236,10 +347,21 @@ class TruthRecorder:
                 return
             now = time.time()
             for msg in mav.parse_buffer(data) or ():
-                if msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
-                    self._rows.append((now, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 1e-2,
-                                       msg.vy * 1e-2, msg.vz * 1e-2, *msg.attitude_quaternion, msg.rollspeed,
-                                       msg.pitchspeed, msg.yawspeed))
+                msg_id = msg.get_msgId()
+                if msg_id == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+                    sample = TruthSample(now, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 1e-2,
+                                         msg.vy * 1e-2, msg.vz * 1e-2, *msg.attitude_quaternion, msg.rollspeed,
+                                         msg.pitchspeed, msg.yawspeed)
+                    self._rows.append(sample)
+                    if self.on_sample is not None:
+                        try:
+                            self.on_sample(sample)
+                        except Exception:  # a consumer's fault must not stop the recording
+                            self.callback_errors += 1
+                elif (msg_id == mavlink2.MAVLINK_MSG_ID_COMMAND_ACK
+                      and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL):
+                    self.rate_result = msg.result
+                    self._rate_acked.set()
 
     def trace(self, origin: tuple[float, float, float] | None = None) -> TruthTrace:
         """Everything recorded so far; positions relative to ``origin`` (lat, lon, alt) or the first sample."""
