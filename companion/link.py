@@ -143,6 +143,24 @@ class MavLink:
         """TIMESYNC: a request (tc1 = 0, ts1 = our ns) or a reply (tc1 = our ns, ts1 echoed)."""
         self.mav.timesync_send(tc1, ts1)
 
+    def send_odometry(self, time_usec: int, frame_id: int, child_frame_id: int, x: float, y: float, z: float,
+                      q, vx: float, vy: float, vz: float, rollspeed: float, pitchspeed: float, yawspeed: float,
+                      pose_covariance, velocity_covariance, reset_counter: int, estimator_type: int,
+                      quality: int) -> None:
+        """ODOMETRY (331) with the fields of ``companion.mocap.odometry_fields``."""
+        self.mav.odometry_send(time_usec, frame_id, child_frame_id, x, y, z, q, vx, vy, vz, rollspeed, pitchspeed,
+                               yawspeed, pose_covariance, velocity_covariance, reset_counter, estimator_type,
+                               quality)
+
+    def send_param_set(self, name: str, raw_value: float, param_type: int) -> None:
+        """PARAM_SET to the autopilot; ``raw_value`` is already in the wire encoding (see px4_params)."""
+        self.mav.param_set_send(self.target_system, self.target_component, name.encode()[:16], raw_value,
+                                param_type)
+
+    def send_param_request_read(self, name: str) -> None:
+        """PARAM_REQUEST_READ by name (index -1)."""
+        self.mav.param_request_read_send(self.target_system, self.target_component, name.encode()[:16], -1)
+
     # -- log-only messages (written to the tlog, never transmitted) --------------------------
     def _log(self, msg) -> None:
         if self.tlog is not None:
