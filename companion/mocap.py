@@ -32,7 +32,7 @@ import numpy as np
 
 from companion import config
 from companion.config import ConfigError, param
-from companion.mrp import quat_multiply
+from companion.mrp import dcm_to_quat, quat_multiply, quat_to_dcm
 from companion.px4_params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamValue
 
 DEFAULT_PATH = config.CONFIG_DIR / "mocap.toml"
@@ -43,6 +43,8 @@ MAV_ESTIMATOR_TYPE_VISION = 2
 MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY = 197
 POSE_COVARIANCE_DIAGONAL = (0, 6, 11, 15, 18, 20)   # x, y, z, roll, pitch, yaw of the 6x6 upper triangle
 MAX_POSITION_M = 1e4
+ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])   # also FRD <-> FLU up to signs
+FLU_TO_FRD = np.diag([1.0, -1.0, -1.0])
 
 
 # -- configuration -------------------------------------------------------------------------------
@@ -157,6 +159,16 @@ class Pose:
     time: float
     position: np.ndarray
     q: np.ndarray
+
+
+def pose_from_enu(t: float, position_enu, q_enu_flu) -> Pose:
+    """The NED/FRD pose of a pose given in a z-up mocap frame (x, y, up) with an FLU body frame.
+
+    The frame's y axis becomes north and x east; with EV yaw and no magnetometer EKF2 takes
+    its heading from that frame, so it need not be aligned with true north.
+    """
+    r = ENU_TO_NED @ quat_to_dcm(np.asarray(q_enu_flu, dtype=np.float64)) @ FLU_TO_FRD
+    return Pose(t, ENU_TO_NED @ np.asarray(position_enu, dtype=np.float64), dcm_to_quat(r))
 
 
 def odometry_fields(pose: Pose, position_std: float, attitude_std: float, frame_id: int = MAV_FRAME_LOCAL_NED,
@@ -304,12 +316,16 @@ class UdpPoseSource:
 
         {"t": 12.345, "position": [north, east, down], "q": [w, x, y, z]}
 
-    position [m] in the mocap frame as NED, q body FRD -> NED, ``t`` [s] the capture time on the
-    mocap's clock (optional: receipt time). Malformed datagrams are counted in ``malformed``
-    and dropped; ``callback(Pose)`` runs in the source's thread.
+    position [m] in the mocap frame as NED, q body FRD -> NED (``frame="enu"``: a z-up frame and
+    an FLU body, converted by ``pose_from_enu``), ``t`` [s] the capture time on the mocap's clock
+    (optional: receipt time). Malformed datagrams are counted in ``malformed`` and dropped;
+    ``callback(Pose)`` runs in the source's thread.
     """
 
-    def __init__(self, host: str, port: int, callback: Callable[[Pose], None]):
+    def __init__(self, host: str, port: int, callback: Callable[[Pose], None], frame: str = "ned"):
+        if frame not in ("ned", "enu"):
+            raise ValueError(f"frame must be 'ned' or 'enu', got {frame!r}")
+        self.frame = frame
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.settimeout(0.2)
@@ -332,8 +348,8 @@ class UdpPoseSource:
         self.sock.close()
 
     @staticmethod
-    def parse(data: bytes, now: float) -> Pose | None:
-        """The pose in a datagram, or None if it is not one."""
+    def parse(data: bytes, now: float, frame: str = "ned") -> Pose | None:
+        """The pose (NED/FRD) in a datagram, or None if it is not one."""
         try:
             obj = json.loads(data)
             position = np.array(obj["position"], dtype=np.float64)
@@ -343,6 +359,10 @@ class UdpPoseSource:
             return None
         if position.shape != (3,) or q.shape != (4,):
             return None
+        if frame == "enu":
+            if not (np.isfinite(q).all() and q @ q > 0.5):
+                return None
+            return pose_from_enu(t, position, q)
         return Pose(t, position, q)
 
     def _run(self) -> None:
@@ -353,7 +373,7 @@ class UdpPoseSource:
                 continue
             except OSError:
                 return
-            pose = self.parse(data, time.monotonic())
+            pose = self.parse(data, time.monotonic(), self.frame)
             if pose is None:
                 self.malformed += 1
                 continue

@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.choices["run"]
     run.add_argument("--source", type=_udp_source, required=True, metavar="udp:HOST:PORT",
                      help='JSON datagrams {"t": s, "position": [n, e, d], "q": [w, x, y, z]}')
+    run.add_argument("--frame", default="ned", choices=("ned", "enu"),
+                     help="the datagrams' frames: ned (NED / FRD body, default) or enu (z-up / FLU body)")
     run.add_argument("--quiet", action="store_true")
     return p
 
@@ -161,7 +163,7 @@ def _run(args, cfg) -> int:
             return EXIT_FAILED
         link.set_source(sysid, MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
         try:
-            source = UdpPoseSource(*args.source, bridge.on_pose)
+            source = UdpPoseSource(*args.source, bridge.on_pose, args.frame)
         except OSError as exc:
             print(f"mocap-bridge: error: cannot listen on udp:{args.source[0]}:{args.source[1]}: {exc}",
                   file=sys.stderr)

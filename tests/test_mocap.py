@@ -14,7 +14,7 @@ from companion.config import ConfigError
 from companion.link import MavLink
 from companion.mocap import (MAV_ESTIMATOR_TYPE_VISION, MAV_FRAME_LOCAL_NED, MocapBridge, Pose, UdpPoseSource,
                              check_pose, ekf2_parameters, load_mocap_config, odometry_fields, perturb,
-                             reported_std, with_bridge)
+                             pose_from_enu, reported_std, with_bridge)
 from companion.mrp import euler_to_quat, quat_multiply
 from companion.px4_params import (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamClient, ParamError,
                                   ParamValue, decode, encode)
@@ -52,6 +52,24 @@ def test_odometry_packs_into_a_mavlink_message_that_decodes_to_the_same_pose():
     assert back.get_type() == "ODOMETRY" and back.estimator_type == 2 and back.frame_id == 1
     assert (back.x, back.y, back.z) == pytest.approx((0.25, 0.5, -1.5))
     assert back.pose_covariance[11] == pytest.approx(1e-4) and back.pose_covariance[20] == pytest.approx(4e-4)
+
+
+def test_a_z_up_mocap_frame_with_flu_body_becomes_ned_frd():
+    # Level, body forward along the frame's x (east in ENU): NED yaw +90 deg, z down.
+    p = pose_from_enu(1.0, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0))
+    assert list(p.position) == [2.0, 1.0, -3.0]
+    assert p.q == pytest.approx(euler_to_quat(0.0, 0.0, math.pi / 2), abs=1e-12)
+    # Nose up 10 deg in FLU (a negative rotation about the left axis) is pitch +10 deg in FRD.
+    half = math.radians(-10.0) / 2
+    p = pose_from_enu(1.0, (0, 0, 0), (math.cos(half), 0.0, math.sin(half), 0.0))
+    assert p.q == pytest.approx(euler_to_quat(0.0, math.radians(10.0), math.pi / 2), abs=1e-12)
+
+
+def test_udp_source_converts_enu_datagrams():
+    data = json.dumps({"t": 2.0, "position": [1, 2, 3], "q": [1, 0, 0, 0]}).encode()
+    p = UdpPoseSource.parse(data, 0.0, "enu")
+    assert list(p.position) == [2.0, 1.0, -3.0]
+    assert UdpPoseSource.parse(json.dumps({"position": [0, 0, 0], "q": [0, 0, 0, 0]}).encode(), 0.0, "enu") is None
 
 
 # -- noise -------------------------------------------------------------------------------------
