@@ -15,14 +15,14 @@ What is asserted and why:
   mostly SIH's noisy IMU (measured: 1-2 cm).
 - The hover goal of issue 8 (truth-vs-reference RMS <= 5 cm in the mission phase) is a
   controller goal that holds physically here (the estimate's floor is 1-2 cm), but today's
-  MSMC limit-cycles on real PX4 and holds 6-8 cm (strict xfail until the fix on main lands).
+  MSMC limit-cycles on real PX4 and holds 6-9 cm (strict xfail until the controller work on
+  main makes it pass; then the marker goes).
   The goal "<= 0.2x PX4's own position control" is not asserted: in this setup PX4's position
   control holds 7.6 cm in hover, a fifth of which is below the estimate's own error.
 """
 
 import math
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,12 +52,10 @@ class MocapFlight:
     bridge_sent: int
     bridge_rejected: dict
     position_std: float
-    wall_time: float
 
 
 @pytest.fixture(scope="module")
 def mocap_flight(tmp_path_factory) -> MocapFlight:
-    t0 = time.monotonic()
     px4 = px4_sitl.start_px4()
     try:
         with mocap_setup(px4) as mocap:
@@ -69,10 +67,9 @@ def mocap_flight(tmp_path_factory) -> MocapFlight:
             flight = MocapFlight(run.returncode, run.stdout[-2000:] + run.stderr[-1000:],
                                  flight_metrics(run.log_path, truth) if run.log_path else {}, mocap.rebooted,
                                  params_after, bridge.sent - sent0, dict(bridge.rejected),
-                                 reported_std(mocap.cfg)[0], 0.0)
+                                 reported_std(mocap.cfg)[0])
     finally:
         px4.stop()
-    flight.wall_time = time.monotonic() - t0
     return flight
 
 
@@ -93,7 +90,7 @@ def test_estimate_is_mocap_grade_in_flight(mocap_flight):
 
 
 @pytest.mark.xfail(strict=True, reason="the MSMC limit-cycles on real PX4 (issue 8 item 3, fix on main): "
-                                       "6-8 cm in hover by truth")
+                                       "6-9 cm in hover by truth")
 def test_hover_goal_by_truth(mocap_flight):
     m = mocap_flight.metrics["mission"]
     assert m["truth_vs_ref"] <= GOAL_HOVER_M, m
