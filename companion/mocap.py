@@ -231,7 +231,7 @@ class MocapBridge:
 
     ``on_pose`` may be called from the source's thread. Without delay it sends at once; with
     ``delay_s`` a worker thread sends each pose when it is due, in order. Counters: ``received``,
-    ``rejected`` (by reason), ``decimated``, ``sent``.
+    ``rejected`` (by reason), ``decimated``, ``sent``, ``send_errors`` (the link refused).
     """
 
     def __init__(self, send: Callable[..., None], cfg: MocapConfig, clock: Callable[[], float] = time.monotonic):
@@ -245,6 +245,7 @@ class MocapBridge:
         self.received = 0
         self.decimated = 0
         self.sent = 0
+        self.send_errors = 0
         self.rejected: dict[str, int] = {}
         self.last_pose: Pose | None = None
         self._last_time = -math.inf
@@ -291,7 +292,11 @@ class MocapBridge:
             self._wake.notify()
 
     def _send(self, pose: Pose, fields_: dict) -> None:
-        self.send(**fields_)
+        try:
+            self.send(**fields_)
+        except OSError:                      # a lost link: count it and keep the source running
+            self.send_errors += 1
+            return
         self.sent += 1
         self.last_pose = pose
 
@@ -308,7 +313,8 @@ class MocapBridge:
     def summary(self) -> str:
         rejected = sum(self.rejected.values())
         return (f"poses received {self.received}, sent {self.sent}, decimated {self.decimated}, "
-                f"rejected {rejected}{' ' + str(self.rejected) if rejected else ''}")
+                f"rejected {rejected}{' ' + str(self.rejected) if rejected else ''}"
+                + (f", send errors {self.send_errors}" if self.send_errors else ""))
 
 
 class UdpPoseSource:

@@ -144,6 +144,20 @@ def test_bridge_keeps_a_jittery_source_at_its_rate_whole():
     assert bridge.sent == 200 and bridge.decimated == 0
 
 
+def test_bridge_counts_a_refusing_link_and_carries_on():
+    calls = []
+
+    def send(**fields):
+        calls.append(fields)
+        if len(calls) == 1:
+            raise OSError("link down")
+
+    bridge = MocapBridge(send, load_mocap_config())
+    bridge.on_pose(pose(t=1.0))
+    bridge.on_pose(pose(t=1.1))
+    assert bridge.send_errors == 1 and bridge.sent == 1 and "send errors 1" in bridge.summary()
+
+
 def test_bridge_reports_source_and_noise_in_the_covariance():
     sent = []
     bridge, cfg = bridge_with(sent, position_noise_m=0.004, attitude_noise_deg=1.0)
