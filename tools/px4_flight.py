@@ -13,7 +13,7 @@ Setups (``setup=``) say how PX4's estimator is fed: "gps" is PX4's default GPS-g
 Another setup (e.g. a mocap-grade one: external-vision ODOMETRY to EKF2) is a ``Setup`` subclass
 registered in ``SETUPS``: ``prepare`` may set parameters and reboot PX4 in its workdir, ``start``
 runs what feeds the estimator during the flight (it may listen to SIH's truth through
-``TruthRecorder.add_listener``), ``stop`` ends it.
+``TruthRecorder.on_sample``), ``stop`` ends it.
 """
 
 from __future__ import annotations
