@@ -110,6 +110,34 @@ def from_table(cls: type, table: dict, where: str):
     return obj
 
 
+def from_layers(cls: type, base: dict, overlay: dict, base_where: str, overlay_where: str):
+    """``cls`` from table ``base`` with the keys of ``overlay`` replacing its own.
+
+    Errors name the overlay (``overlay_where``) when it has keys, else the base.
+    """
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overlay) - known)
+    if unknown:
+        raise ConfigError(f"{overlay_where}: unknown key '{unknown[0]}' (known: {', '.join(sorted(known))})")
+    return from_table(cls, {**base, **overlay}, overlay_where if overlay else base_where)
+
+
+def load_overlaid(cls: type, base_path: str | Path, overlay_path: str | Path | None, section: str):
+    """``cls`` from table ``section`` of ``base_path``, with the same table of ``overlay_path`` (if any) on top.
+
+    An overlay file without that table changes nothing.
+    """
+    base = read_toml(base_path)
+    if section not in base:
+        raise ConfigError(f"{base_path}: missing table [{section}]")
+    overlay: Any = {}
+    if overlay_path is not None and Path(overlay_path).resolve() != Path(base_path).resolve():
+        overlay = read_toml(overlay_path).get(section, {})
+        if not isinstance(overlay, dict):
+            raise ConfigError(f"{overlay_path}: {section}: expected a table, got {overlay!r}")
+    return from_layers(cls, base[section], overlay, f"{base_path}: {section}", f"{overlay_path}: {section}")
+
+
 def read_toml(path: str | Path) -> dict:
     """Parse a TOML file; a missing or malformed file raises a one-line ConfigError."""
     path = Path(path)

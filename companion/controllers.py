@@ -5,6 +5,7 @@
 (e.g. 0.8 x truth), ``vehicle`` (a ``sitl_mock.vehicle.Vehicle`` or anything with
 ``thrust_max``, ``body.gravity`` and ``rotors``) supplies the thrust limit, gravity and
 the cascade's torque authority; other keywords replace fields of the config table.
+``config_path`` is an overlay: its tables replace single keys of config/controller.toml's.
 """
 
 from __future__ import annotations
@@ -32,11 +33,17 @@ def _vehicle_fields(name: str, vehicle) -> dict:
 
 def make_controller(name: str, config_path=None, *, mass: float | None = None, inertia=None, vehicle=None,
                     table: str | None = None, **fields):
-    """A fresh controller ``name`` (one of CONTROLLERS) from table ``table`` (default: ``name``) of ``config_path``."""
+    """A fresh controller ``name`` (one of CONTROLLERS) from table ``table`` (default: ``name``).
+
+    The table comes from config/controller.toml with the same table of ``config_path`` (if given) on top.
+    """
     if name not in CONTROLLERS:
         raise ConfigError(f"controller must be one of {', '.join(CONTROLLERS)}, got {name!r}")
-    path = config_path or config.CONFIG_DIR / "controller.toml"
     section = table or name
+
+    def load(cls):
+        return config.load_overlaid(cls, config.CONFIG_DIR / "controller.toml", config_path, section)
+
     gravity = float(vehicle.body.gravity) if vehicle is not None else 9.81
     model = _vehicle_fields(name, vehicle)
     if name == "msmc":
@@ -44,14 +51,14 @@ def make_controller(name: str, config_path=None, *, mass: float | None = None, i
             model["mass_initial"] = float(mass)
         if inertia is not None:
             model["inertia_initial"] = tuple(float(v) for v in inertia)
-        cfg = dataclasses.replace(config.load(MsmcConfig, path, section), **model, **fields)
+        cfg = dataclasses.replace(load(MsmcConfig), **model, **fields)
         return MsmcController(cfg, gravity=gravity)
     if mass is not None:
         model["mass"] = float(mass)
     if name == "cascade":
-        cfg = dataclasses.replace(config.load(CascadeConfig, path, section), **model, **fields)
+        cfg = dataclasses.replace(load(CascadeConfig), **model, **fields)
         return CascadeController(cfg, gravity=gravity)
     if inertia is not None:
         model["inertia"] = tuple(float(v) for v in inertia)
-    cfg = dataclasses.replace(config.load(GeometricConfig, path, section), **model, **fields)
+    cfg = dataclasses.replace(load(GeometricConfig), **model, **fields)
     return GeometricController(cfg, gravity=gravity)

@@ -7,7 +7,6 @@ optional ``[msmc]`` table in it overrides single keys of ``config/controller.tom
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -130,10 +129,5 @@ def load_settings(path: str | Path | None = None,
         raise ConfigError(f"{path}: msmc: expected a table, got {overlay!r}")
     companion = config.from_table(CompanionConfig, table, f"{path}:")
     base = config.read_toml(controller_path).get("msmc", {})
-    merged = {**base, **overlay}
-    where = f"{path}: msmc" if overlay else f"{controller_path}: msmc"
-    unknown = sorted(set(overlay) - {f.name for f in dataclasses.fields(MsmcConfig)})
-    if unknown:
-        raise ConfigError(f"{path}: msmc: unknown key '{unknown[0]}'")
-    gains = config.from_table(MsmcConfig, merged, where)
+    gains = config.from_layers(MsmcConfig, base, overlay, f"{controller_path}: msmc", f"{path}: msmc")
     return companion, gains

@@ -36,6 +36,20 @@ def _floats(text: str, count: int) -> tuple[float, ...]:
     return values
 
 
+def wind_force(text: str) -> tuple[float, float, float]:
+    """FX,FY,FZ [N, NED] of --wind (also tools/simulate.py's)."""
+    try:
+        values = _floats(text, 3)
+        if max(map(abs, values)) > 1000.0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,FZ in N (NED, each within +-1000), got {text!r}") from None
+    return values
+
+
+turbulence_intensity = _number(0.0, 100.0)   # SIGMA [N] of --turbulence
+
+
 def _blackout(text: str) -> tuple[float, float]:
     try:
         start, duration = _floats(text.replace(":", ","), 2)
@@ -86,6 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bind", default="0.0.0.0", help="address the links bind to")
     p.add_argument("--vehicle", default="default", help="vehicle file or preset name (default, sih)")
     p.add_argument("--disturbance", choices=MODELS, default="paper", help="disturbance model (default paper)")
+    p.add_argument("--wind", type=wind_force, default=(0.0, 0.0, 0.0), metavar="FX,FY,FZ",
+                   help="constant wind force in N (NED) on top of --disturbance (k_v v_wind for SIH's drag k_v)")
+    p.add_argument("--turbulence", type=turbulence_intensity, default=0.0, metavar="SIGMA",
+                   help="Dryden turbulence of force intensity SIGMA in N (seeded with --seed)")
     p.add_argument("--speed", type=_number(0.01, 1000.0), default=1.0, help="simulation clock / wall clock")
     p.add_argument("--lockstep", action="store_true", help="advance one period per received setpoint")
     p.add_argument("--lockstep-period", type=_number(0.002, 1.0), default=0.01,
@@ -133,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     opt = Options(instance=args.instance, gcs_port=args.gcs_port, gcs_remote_port=args.gcs_remote_port,
                   onboard_port=args.onboard_port, onboard_remote_port=args.onboard_remote_port,
                   remote_host=args.remote_host, bind_host=args.bind, vehicle=vehicle, disturbance=args.disturbance,
+                  wind=args.wind, turbulence=args.turbulence,
                   speed=args.speed, lockstep=args.lockstep, lockstep_period=args.lockstep_period,
                   lockstep_grace=args.lockstep_grace, seed=args.seed, quiet=args.quiet,
                   loss_in=args.loss if args.loss_in is None else args.loss_in,

@@ -70,7 +70,10 @@ def allocate(thrust, torque, p):
 
 @njit(cache=True)
 def derivative_into(x, command, p, dist, work, dx):
-    """Write dx/dt of the plant at x with rotor commands ``command`` into ``dx``; ``work`` is 6 floats."""
+    """Write dx/dt of the plant at x with rotor commands ``command`` into ``dx``; ``work`` is 6 floats.
+
+    ``dist`` is a packed ``Disturbance`` (wind, turbulence, gusts: sitl_mock/disturbance.py).
+    """
     u0, u1, u2, u3 = x[13], x[14], x[15], x[16]
     tmax = p[P_TMAX]
     thrust = tmax * (u0 + u1 + u2 + u3)

@@ -30,6 +30,7 @@ TICK = 0.002
 LOCKSTEP_SPIN = 0.002
 PHYSICS_DT = 0.001
 EARTH_RADIUS = 6371000.0
+TURBULENCE_PERIOD_S = 1800.0   # the turbulence repeats after this (or the run's duration)
 MAG_NED = np.array((0.21, 0.015, 0.43))
 COMMAND_FRAMES = (0, 3, 5, 6)
 ID = mio.MSG_IDS
@@ -51,6 +52,8 @@ class Options:
     bind_host: str = "0.0.0.0"
     vehicle: Vehicle = field(default_factory=Vehicle)
     disturbance: str = "paper"
+    wind: tuple[float, float, float] = (0.0, 0.0, 0.0)    # N, NED
+    turbulence: float = 0.0                              # N, Dryden intensity
     speed: float = 1.0
     lockstep: bool = False
     lockstep_period: float = 0.01
@@ -87,7 +90,8 @@ class MockServer:
         self.opt = opt
         i = opt.instance
         self.vehicle = opt.vehicle
-        disturbance = Disturbance(opt.disturbance, seed=opt.seed)
+        disturbance = Disturbance(opt.disturbance, seed=opt.seed, wind=opt.wind, turbulence=opt.turbulence,
+                                  turbulence_period=min(opt.duration, TURBULENCE_PERIOD_S))
         for gust in opt.gusts:
             disturbance = disturbance.with_gust(gust)
         self.plant = Plant(self.vehicle, disturbance)

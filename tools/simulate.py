@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from companion.config import ConfigError  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.controllers import make_controller as build_controller  # noqa: E402
+from sitl_mock.cli import turbulence_intensity, wind_force  # noqa: E402
 from sitl_mock.disturbance import MODELS, Disturbance  # noqa: E402
 from sitl_mock.inprocess import FlightRecord, fly  # noqa: E402
 from sitl_mock.plant import Plant  # noqa: E402
@@ -43,7 +44,7 @@ def write_csv(rec: FlightRecord, path: Path) -> None:
     for name, arr in (("pos", rec.position), ("vel", rec.velocity), ("ref_pos", rec.ref_position),
                       ("ref_vel", rec.ref_velocity), ("sigma", rec.sigma), ("omega", rec.omega)):
         cols.append((name, arr))
-    for name in ("sigma_d", "s1", "s2", "s3", "s4", "omega_c", "omega_d"):
+    for name in ("sigma_d", "s1", "s2", "s3", "s4", "omega_c", "omega_d", "d_hat", "kv_hat", "tau_hat"):
         if name in sig:
             cols.append((name, sig[name]))
     cols += [("m_hat", np.asarray(sig["m_hat"])[:, None]), ("xi_hat", sig["xi_hat"]),
@@ -152,12 +153,17 @@ def parse_args(argv):
     p.add_argument("--mission", default="paper_takeoff_hover_land", help="mission file or name")
     p.add_argument("--vehicle", default="default", help="vehicle file or preset name")
     p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"))
-    p.add_argument("--config", default=None, help="controller gains (default config/controller.toml)")
+    p.add_argument("--config", default=None,
+                   help="controller gains on top of config/controller.toml (its tables replace single keys)")
     p.add_argument("--controller-rate", type=float, default=250.0, help="Hz (default 250)")
     p.add_argument("--plant-rate", type=float, default=1000.0, help="Hz (default 1000)")
     p.add_argument("--disturbance", default="paper", choices=MODELS)
     p.add_argument("--disturbance-scale", type=float, default=1.0)
-    p.add_argument("--seed", type=int, default=0, help="seed of random gusts")
+    p.add_argument("--wind", type=wind_force, default=(0.0, 0.0, 0.0), metavar="FX,FY,FZ",
+                   help="constant wind force in N (NED) on top of --disturbance: k_v v_wind for SIH's drag k_v")
+    p.add_argument("--turbulence", type=turbulence_intensity, default=0.0, metavar="SIGMA",
+                   help="Dryden turbulence of force intensity SIGMA in N (seeded with --seed)")
+    p.add_argument("--seed", type=int, default=0, help="seed of random gusts and turbulence")
     p.add_argument("--mass-error", type=float, default=-0.2, help="m_hat(0)/m - 1 (default -0.2)")
     p.add_argument("--inertia-error", type=float, default=-0.2, help="xi_hat(0)/xi - 1 (default -0.2)")
     p.add_argument("--duration", type=float, default=None, help="s (default: the mission's)")
@@ -188,11 +194,15 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     plant = Plant(vehicle, Disturbance(args.disturbance, scale=args.disturbance_scale, seed=args.seed,
-                                       duration=mission.duration + 10.0))
+                                       duration=mission.duration + 10.0, wind=args.wind,
+                                       turbulence=args.turbulence))
     rec = fly(mission, controller, plant, controller_rate=args.controller_rate,
               plant_rate=args.plant_rate, duration=args.duration)
     metrics = rec.metrics(metrics_window(mission))
     metrics.update(mission=mission.name, controller=args.controller)
+    for name in ("d_hat", "kv_hat", "tau_hat"):
+        if name in rec.signals:
+            metrics[f"{name}_final"] = np.asarray(rec.signals[name][-1]).tolist()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rec, out / "flight.csv")
