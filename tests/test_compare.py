@@ -13,7 +13,8 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import compare  # noqa: E402
 
-QUICK = ["--quick", "--missions", "paper_takeoff_hover_land,paper_stabilize", "--no-plots"]
+QUICK = ["--quick", "--missions", "paper_takeoff_hover_land,paper_stabilize", "--controllers", "msmc,cascade,geometric",
+         "--no-plots"]
 
 
 def run_tool(out, *args):
@@ -32,7 +33,7 @@ def test_quick_run_has_one_row_per_case_and_is_identical_on_one_and_two_workers(
         for c in ("msmc", "cascade", "geometric")}
     for r in one:
         assert {"settle_time_s", "rms_pos_err_m", "max_pos_err_m"} <= set(r)
-    rows = [line for line in table.splitlines() if line.startswith("| paper_")]
+    rows = [line for line in table.splitlines() if line.startswith("| paper_") and "| inprocess |" in line]
     assert len(rows) == len(one)
 
 
@@ -84,6 +85,58 @@ def test_breaking_point_reports_the_first_failure_on_each_side():
     assert compare.breaking_point(rows) == "-0.4 (error > 0.5 m); +0.4 (error > 0.5 m)"
     rows = [dict(sweep_value=v, status="ok", failure="") for v in (0.0, 1.0, 2.0)]
     assert compare.breaking_point(rows) == "none to 2"
+
+
+def test_with_d_hat_the_msmc_holds_the_cascades_wind_and_fails_only_beyond_the_tilt_limit():
+    """Circle in a constant wind: the paper's law fails at 2 N (its robust term covers |d1| <= m eta1 = 0.35 N);
+    with d_hat the MSMC fails no earlier than the cascade and holds 8 N, and at 10 N, beyond the m g tan(45 deg)
+    = 9.81 N the tilt limit lets any controller hold, it fails too."""
+    vehicle = compare.load_vehicle("default")
+    tilt_limit = vehicle.mass * vehicle.body.gravity * np.tan(np.radians(45.0))
+    forces = (6.0, 7.0, 8.0, 9.0, 10.0)
+    assert forces[-1] > tilt_limit > forces[-2]
+
+    def first_failure(controller):
+        for w in forces:
+            row = compare.run_case(compare.Case("circle", controller, disturbance="none", wind_n=w))
+            if row["status"] != "ok":
+                return w
+        return np.inf
+
+    assert compare.run_case(compare.Case("circle", "msmc", disturbance="none", wind_n=2.0))["status"] == "failed"
+    with_d_hat, cascade = first_failure("msmc_dhat"), first_failure("cascade")
+    assert cascade <= with_d_hat == forces[-1]
+
+
+def test_on_a_gusty_day_d_hat_halves_the_cascades_error():
+    rows = {c: compare.run_case(compare.Case("circle", c, disturbance="none", wind_n=compare.GUSTY_WIND_N,
+                                             turbulence_n=compare.GUSTY_TURBULENCE_N))
+            for c in ("msmc", "msmc_dhat", "msmc_dhat_drag", "cascade")}
+    assert rows["msmc"]["status"] == "failed"            # the paper's law: 3 N is beyond m eta1
+    for variant in ("msmc_dhat", "msmc_dhat_drag"):
+        assert rows[variant]["status"] == "ok"
+        assert rows[variant]["rms_pos_err_m"] <= 0.5 * rows["cascade"]["rms_pos_err_m"]
+
+
+@pytest.mark.parametrize("mission", compare.MISSIONS)
+def test_on_the_paper_missions_d_hat_costs_at_most_ten_percent(mission):
+    rms = {c: compare.run_case(compare.Case(mission, c))["rms_pos_err_m"] for c in ("msmc", "msmc_dhat", "msmc_dhat_drag")}
+    assert rms["msmc_dhat"] <= 1.1 * rms["msmc"]
+    assert rms["msmc_dhat_drag"] <= 1.1 * rms["msmc"]
+
+
+def test_vehicle_and_overlay_files_of_the_mavlink_path_load_back(tmp_path):
+    from companion.settings import load_settings
+    from sitl_mock.vehicle import load_vehicle
+
+    case = compare.Case("circle", "msmc_dhat_drag", "mavlink", drag=compare.SIH_DRAG)
+    vehicle = compare.case_vehicle(case)
+    (tmp_path / "v.toml").write_text(compare.vehicle_toml(vehicle))
+    assert load_vehicle(tmp_path / "v.toml") == vehicle
+    fields = compare.VARIANTS["msmc_dhat_drag"][2]
+    (tmp_path / "c.toml").write_text("[msmc]\n" + "".join(f"{k} = {compare.toml_value(v)}\n" for k, v in fields.items()))
+    _, gains = load_settings(tmp_path / "c.toml")
+    assert gains.disturbance_estimation and gains.drag_estimation
 
 
 def test_dask_local_cluster_gives_the_same_rows():

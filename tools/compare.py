@@ -1,10 +1,13 @@
 #!/usr/bin/env python3
 """Controller bench: every controller on every mission, in-process and over a link, plus robustness sweeps.
 
-    python tools/compare.py [--quick] [--sweep] [--workers N] [--dask ADDRESS] --out DIR
+    python tools/compare.py [--quick] [--sweep] [--wind] [--workers N] [--dask ADDRESS] --out DIR
 
 Every case flies the default vehicle with the paper's disturbance and, unless a sweep
 says otherwise, a model of 0.8 x the true mass and inertia for every controller.
+``--wind`` adds the outdoor cases: a gusty day (a mean wind force of 3 N plus Dryden
+turbulence of 1 N, no paper disturbance) and SIH's linear drag (1 N/(m/s), paper disturbance)
+on every mission, and, with ``--sweep``, the wind sweep over MAVLink and a turbulence sweep.
 Paths: ``inprocess`` (controller torque straight to the rotors at 250 Hz),
 ``link_model`` (in-process model of the MAVLink path: state samples at the link rate
 reach the controller one latency late, possibly lost; its rate command and thrust reach
@@ -47,9 +50,15 @@ from sitl_mock.plant import Plant  # noqa: E402
 from sitl_mock.vehicle import load_vehicle  # noqa: E402
 
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
-# Controller label -> (controller name, config table).
-VARIANTS = {name: (name, None) for name in CONTROLLERS}
-VARIANTS["cascade_px4_defaults"] = ("cascade", "cascade_px4_defaults")
+# Controller label -> (controller name, config table, fields replaced in that table).
+VARIANTS = {name: (name, None, {}) for name in CONTROLLERS}
+VARIANTS["msmc_dhat"] = ("msmc", None, {"disturbance_estimation": True})
+VARIANTS["msmc_dhat_drag"] = ("msmc", None, {"disturbance_estimation": True, "drag_estimation": True})
+VARIANTS["cascade_px4_defaults"] = ("cascade", "cascade_px4_defaults", {})
+DEFAULT_CONTROLLERS = "msmc,msmc_dhat,msmc_dhat_drag,cascade,geometric"
+GUSTY_WIND_N = 3.0                       # the gusty day: mean wind force [N] towards north
+GUSTY_TURBULENCE_N = 1.0                 # and its Dryden intensity [N]
+SIH_DRAG = 1.0                           # SIH_KDV, N/(m/s)
 PATHS = ("inprocess", "link_model", "mavlink")
 MODEL_ERROR = -0.2
 FAIL_POSITION_ERROR_M = 0.5
@@ -72,7 +81,10 @@ class Case:
     inertia_error: float = MODEL_ERROR       # model inertia / true inertia - 1
     disturbance: str = "paper"
     disturbance_scale: float = 1.0
-    wind_n: float = 0.0                      # constant force [N] towards north (disturbance "wind")
+    wind_n: float = 0.0                      # constant wind force [N] towards north, on top of the disturbance
+    turbulence_n: float = 0.0                # Dryden turbulence intensity [N]
+    drag: float = 0.0                        # the vehicle's linear drag [N/(m/s)] (SIH_KDV)
+    group: str = "paper"                     # table of the report: paper, gusty, drag
     link_rate_hz: float = MAVLINK_RATE_HZ
     latency_s: float = MAVLINK_LATENCY_S     # one way
     loss: float = 0.0                        # fraction of state samples lost
@@ -151,18 +163,23 @@ class LinkModel:
         return ControlOutput(active.thrust, torque, active.omega_c, active.signals, active.saturated)
 
 
+def case_vehicle(case: Case):
+    """The default vehicle with the case's linear drag."""
+    vehicle = load_vehicle("default")
+    return dataclasses.replace(vehicle, aero=dataclasses.replace(vehicle.aero, linear_drag=case.drag))
+
+
 def build_case(case: Case):
     """(mission, controller, plant, controller rate [Hz]) of an in-process or link-model case."""
-    vehicle = load_vehicle("default")
+    vehicle = case_vehicle(case)
     mission = load_mission(case.mission)
-    name, table = VARIANTS[case.controller]
+    name, table, fields = VARIANTS[case.controller]
     controller = make_controller(name, mass=vehicle.mass * (1.0 + case.mass_error),
-                                 inertia=vehicle.inertia * (1.0 + case.inertia_error), vehicle=vehicle, table=table)
-    if case.disturbance == "wind":
-        disturbance = Disturbance("wind", wind=(case.wind_n, 0.0, 0.0))
-    else:
-        disturbance = Disturbance(case.disturbance, scale=case.disturbance_scale, seed=case.seed,
-                                  duration=mission.duration + 10.0)
+                                 inertia=vehicle.inertia * (1.0 + case.inertia_error), vehicle=vehicle, table=table,
+                                 **fields)
+    disturbance = Disturbance(case.disturbance, scale=case.disturbance_scale, seed=case.seed,
+                              duration=mission.duration + 10.0, wind=(case.wind_n, 0.0, 0.0),
+                              turbulence=case.turbulence_n)
     plant = Plant(vehicle, disturbance)
     if case.path == "inprocess":
         return mission, controller, plant, IN_PROCESS_RATE_HZ
@@ -225,6 +242,8 @@ def run_case(case: Case) -> dict:
             torque_sat_fraction=metrics["torque_sat_fraction"],
             torque_rate_rms=torque_rate_rms(rec, start),
             m_hat_final=metrics["m_hat_final"],
+            d_hat_final=rec.signals["d_hat"][-1].tolist() if "d_hat" in rec.signals else None,
+            kv_hat_final=float(rec.signals["kv_hat"][-1]) if "kv_hat" in rec.signals else None,
             trace_t=rec.t[::step].tolist(),
             trace_err=rec.position_error[::step].tolist(),
         )
@@ -238,17 +257,22 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     from companion.mrp import mrp_relative
     from fly_mock import fly
 
-    vehicle = load_vehicle("default")
+    vehicle = case_vehicle(case)
     mass = vehicle.mass * (1.0 + case.mass_error)
     inertia = [float(v) for v in vehicle.inertia * (1.0 + case.inertia_error)]
+    name, _, fields = VARIANTS[case.controller]
     with tempfile.TemporaryDirectory(prefix="compare_mavlink_") as tmp:
         tmp = Path(tmp)
         cfg = tmp / "companion.toml"
-        cfg.write_text((ROOT / "config" / "companion.toml").read_text()
-                       + f"\n[msmc]\nmass_initial = {mass!r}\ninertia_initial = {inertia!r}\n")
+        overlay = {"mass_initial": mass, "inertia_initial": inertia, **fields}
+        cfg.write_text((ROOT / "config" / "companion.toml").read_text() + "\n[msmc]\n"
+                       + "".join(f"{k} = {toml_value(v)}\n" for k, v in overlay.items()))
+        vehicle_file = tmp / "vehicle.toml"
+        vehicle_file.write_text(vehicle_toml(vehicle))
         mock_args = ["--lockstep", "--lockstep-period", repr(1.0 / MAVLINK_RATE_HZ), "--latency", repr(case.latency_s),
-                     "--disturbance", case.disturbance, "--seed", str(case.seed)]
-        companion_args = ["--controller", VARIANTS[case.controller][0], "--rate", repr(MAVLINK_RATE_HZ),
+                     "--disturbance", case.disturbance, "--seed", str(case.seed), "--vehicle", str(vehicle_file),
+                     "--wind", f"{case.wind_n!r},0,0", "--turbulence", repr(case.turbulence_n)]
+        companion_args = ["--controller", name, "--rate", repr(MAVLINK_RATE_HZ),
                           "--config", str(cfg), "--latency-compensation", repr(2 * case.latency_s), "--quiet"]
         flight = fly(case.mission, mock_args, companion_args, log_dir=tmp / "logs",
                      connect="udpout" if case.latency_s > 0 else "udpin")
@@ -288,16 +312,49 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     return {k: _finite_or_none(v) for k, v in row.items()}
 
 
-def comparison_cases(missions, controllers, paths, seed: int) -> list[Case]:
-    return [Case(m, c, p, seed=seed) for m in missions for c in controllers for p in paths]
+def toml_value(value) -> str:
+    """A TOML literal of a bool, number, string or list of numbers."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, str):
+        return json.dumps(value)
+    return repr(float(value))
 
 
+def vehicle_toml(vehicle) -> str:
+    """A vehicle file (config/vehicles/*.toml layout) for ``vehicle``."""
+    lines, tables = [], []
+    for key, value in dataclasses.asdict(vehicle).items():
+        if isinstance(value, dict):
+            tables += ["", f"[{key}]"] + [f"{k} = {toml_value(v)}" for k, v in value.items()]
+        else:
+            lines.append(f"{key} = {toml_value(value)}")
+    return "\n".join(lines + tables) + "\n"
+
+
+def comparison_cases(missions, controllers, paths, seed: int, **conditions) -> list[Case]:
+    return [Case(m, c, p, seed=seed, **conditions) for m in missions for c in controllers for p in paths]
+
+
+def outdoor_cases(missions, controllers, paths, seed: int) -> list[Case]:
+    """The gusty day (3 N mean wind, 1 N turbulence, no paper disturbance) and SIH's drag (paper disturbance)."""
+    return (comparison_cases(missions, controllers, paths, seed, group="gusty", disturbance="none",
+                             wind_n=GUSTY_WIND_N, turbulence_n=GUSTY_TURBULENCE_N)
+            + comparison_cases(missions, controllers, paths, seed, group="drag", drag=SIH_DRAG))
+
+
+WIND_FORCES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9.5, 10)   # m g tan(45 deg) = 9.81 N is the tilt limit
+OUTDOOR_SWEEPS = ("wind_mavlink", "turbulence")
 # Sweep name -> (Case field, values, label, unit scale for the plot axis).
 SWEEPS = {
     "disturbance": ("disturbance_scale", (1, 2, 3, 5, 7, 10, 15, 20, 30, 50), "paper disturbance x", 1.0),
     "mass_error": ("mass_error", tuple(round(0.1 * k, 1) for k in range(-5, 6)), "model mass error [%]", 100.0),
     "inertia_error": ("inertia_error", (-0.5, -0.25, 0.0, 0.25, 0.5, 1.0, 2.0), "model inertia error [%]", 100.0),
-    "wind": ("wind_n", (0, 1, 2, 3, 4, 5, 6, 8, 10), "constant wind force [N]", 1.0),
+    "wind": ("wind_n", WIND_FORCES, "constant wind force [N]", 1.0),
+    "wind_mavlink": ("wind_n", WIND_FORCES, "constant wind force over MAVLink [N]", 1.0),
+    "turbulence": ("turbulence_n", (0, 0.5, 1, 1.5, 2, 3, 4), "turbulence intensity in a 3 N mean wind [N]", 1.0),
     "latency_100hz": ("latency_s", tuple(0.01 * k for k in range(9)), "one-way latency at 100 Hz [ms]", 1000.0),
     "latency_50hz": ("latency_s", tuple(0.01 * k for k in range(9)), "one-way latency at 50 Hz [ms]", 1000.0),
     "latency_50hz_uncompensated": ("latency_s", tuple(0.01 * k for k in range(9)),
@@ -306,14 +363,20 @@ SWEEPS = {
 }
 
 
-def sweep_cases(mission: str, controllers, seed: int) -> list[Case]:
+def sweep_cases(mission: str, controllers, seed: int, outdoor: bool = False) -> list[Case]:
     cases = []
     for sweep, (field, values, _, _) in SWEEPS.items():
-        base = dict(mission=mission, seed=seed, sweep=sweep)
+        if sweep in OUTDOOR_SWEEPS and not outdoor:
+            continue
+        base = dict(mission=mission, seed=seed, sweep=sweep, group="sweep")
         if sweep in ("mass_error", "inertia_error"):
             base.update(mass_error=0.0, inertia_error=0.0)
-        if sweep == "wind":
-            base.update(disturbance="wind")
+        if sweep.startswith("wind"):
+            base.update(disturbance="none")
+        if sweep == "wind_mavlink":
+            base.update(path="mavlink")
+        if sweep == "turbulence":
+            base.update(disturbance="none", wind_n=GUSTY_WIND_N)
         if sweep.startswith("latency") or sweep == "loss":
             base.update(path="link_model", link_rate_hz=50.0 if "50hz" in sweep else 100.0,
                         compensate_latency="uncompensated" not in sweep)
@@ -359,13 +422,16 @@ def _fmt(value, scale=1.0, digits=2):
     return "-" if value is None else f"{value * scale:.{digits}f}"
 
 
-def results_markdown(rows: list[dict], sweep_rows: list[dict], title: str) -> str:
-    lines = [f"# {title}", "",
-             "Default vehicle (1 kg, SIH quad), paper disturbance (eq. 37-38), every controller's model mass and "
-             "inertia 0.8 x truth. Errors from the settle time (paper_stabilize) or from 5 s (others). "
-             "Settle: last entry into the 5 cm band. Torque rate: RMS of d(tau)/dt, N m/s (chattering). "
-             "Failure: max error > 0.5 m, a flip (tilt > 90 deg) or divergence (error > 10 m).", "",
-             "| mission | controller | path | status | settle [s] | RMS err [cm] | max err [cm] | max att err [deg] "
+GROUPS = {
+    "paper": "Paper disturbance (eq. 37-38)",
+    "gusty": f"Gusty day: a mean wind force of {GUSTY_WIND_N:g} N towards north plus Dryden turbulence of "
+             f"{GUSTY_TURBULENCE_N:g} N, no paper disturbance",
+    "drag": f"SIH's linear drag ({SIH_DRAG:g} N/(m/s)) and the paper disturbance",
+}
+
+
+def _case_table(rows: list[dict]) -> list[str]:
+    lines = ["| mission | controller | path | status | settle [s] | RMS err [cm] | max err [cm] | max att err [deg] "
              "| thrust sat [%] | torque sat [%] | torque rate [N m/s] |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -377,18 +443,70 @@ def results_markdown(rows: list[dict], sweep_rows: list[dict], title: str) -> st
                      f"| {_fmt(r['settle_time_s'])} | {_fmt(r['rms_pos_err_m'], 100)} | {_fmt(r['max_pos_err_m'], 100)} "
                      f"| {_fmt(r['max_att_err_deg'])} | {_fmt(r['thrust_sat_fraction'], 100, 1)} "
                      f"| {_fmt(r['torque_sat_fraction'], 100, 1)} | {_fmt(r['torque_rate_rms'], 1, 3)} |")
+    return lines
+
+
+def _side_by_side(rows: list[dict]) -> list[str]:
+    """RMS error [cm] per mission (rows) and controller (columns), one cell per path: a / b / c."""
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    paths = list(dict.fromkeys(r["path"] for r in rows))
+    lines = [f"RMS error [cm], {' / '.join(paths)} (x: failed):", "",
+             "| mission | " + " | ".join(controllers) + " |", "|---" * (len(controllers) + 1) + "|"]
+    for mission in dict.fromkeys(r["mission"] for r in rows):
+        cells = []
+        for c in controllers:
+            parts = []
+            for path in paths:
+                match = [r for r in rows if r["mission"] == mission and r["controller"] == c and r["path"] == path]
+                if not match or match[0].get("rms_pos_err_m") is None:
+                    parts.append("-")
+                else:
+                    parts.append(_fmt(match[0]["rms_pos_err_m"], 100) + ("x" if match[0]["status"] != "ok" else ""))
+            cells.append(" / ".join(parts))
+        lines.append(f"| {mission} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def results_markdown(rows: list[dict], sweep_rows: list[dict], title: str) -> str:
+    lines = [f"# {title}", "",
+             "Default vehicle (1 kg, SIH quad), every controller's model mass and inertia 0.8 x truth. "
+             "Errors from the settle time (paper_stabilize) or from 5 s (others). "
+             "Settle: last entry into the 5 cm band. Torque rate: RMS of d(tau)/dt, N m/s (chattering). "
+             "Failure: max error > 0.5 m, a flip (tilt > 90 deg) or divergence (error > 10 m)."]
+    for group, heading in GROUPS.items():
+        chosen = [r for r in rows if r.get("group", "paper") == group]
+        if chosen:
+            lines += ["", f"## {heading}", ""] + _side_by_side(chosen) + [""] + _case_table(chosen)
     if sweep_rows:
         controllers = list(dict.fromkeys(r["controller"] for r in sweep_rows))
         lines += ["", f"## Breaking points (mission {sweep_rows[0]['mission']})", "",
                   "First swept value that fails (first failing value on each side for signed sweeps).", "",
                   "| sweep | " + " | ".join(controllers) + " |", "|---" * (len(controllers) + 1) + "|"]
         for sweep, (_, _, label, scale) in SWEEPS.items():
+            if not any(r["sweep"] == sweep for r in sweep_rows):
+                continue
             cells = []
             for c in controllers:
                 rows_c = [dict(r, sweep_value=r["sweep_value"] * scale) for r in sweep_rows
                           if r["sweep"] == sweep and r["controller"] == c]
                 cells.append(breaking_point(rows_c) if rows_c else "-")
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        for sweep in ("wind", "wind_mavlink", "turbulence"):
+            chosen = [r for r in sweep_rows if r["sweep"] == sweep]
+            if not chosen:
+                continue
+            values = sorted(dict.fromkeys(r["sweep_value"] for r in chosen))
+            lines += ["", f"RMS error [cm] on the sweep: {SWEEPS[sweep][2]} (x: failed)", "",
+                      "| value | " + " | ".join(controllers) + " |", "|---" * (len(controllers) + 1) + "|"]
+            for v in values:
+                cells = []
+                for c in controllers:
+                    match = [r for r in chosen if r["sweep_value"] == v and r["controller"] == c]
+                    if not match or match[0].get("rms_pos_err_m") is None:
+                        cells.append("-" if not match else "x")
+                    else:
+                        cells.append(_fmt(match[0]["rms_pos_err_m"], 100) + ("x" if match[0]["status"] != "ok" else ""))
+                lines.append(f"| {v:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -406,22 +524,27 @@ def _save_log_axes(fig, ax, xlabel: str, ylabel: str, title: str, path: Path) ->
 
 
 def plot_errors(rows: list[dict], out: Path) -> list[Path]:
-    """One PNG per mission and path: the position error of every controller on one axis."""
+    """One PNG per group, mission and path: the position error of every controller on one axis."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     files = []
-    for mission in dict.fromkeys(r["mission"] for r in rows):
-        for path in dict.fromkeys(r["path"] for r in rows):
-            chosen = [r for r in rows if r["mission"] == mission and r["path"] == path and r.get("trace_t")]
-            if not chosen:
-                continue
-            fig, ax = plt.subplots(figsize=(8, 4))
-            for r in chosen:
-                ax.plot(r["trace_t"], np.array(r["trace_err"]) * 100.0, label=r["controller"], lw=1.0)
-            files.append(_save_log_axes(fig, ax, "t [s]", "position error [cm]",
-                                        f"{mission} ({path}, model 0.8 x truth, paper disturbance)",
-                                        out / f"errors_{mission}_{path}.png"))
+    conditions = {"paper": "paper disturbance", "gusty": "gusty day", "drag": "SIH drag"}
+    for group in dict.fromkeys(r.get("group", "paper") for r in rows):
+        prefix = "errors" if group == "paper" else f"errors_{group}"
+        for mission in dict.fromkeys(r["mission"] for r in rows):
+            for path in dict.fromkeys(r["path"] for r in rows):
+                chosen = [r for r in rows if r.get("group", "paper") == group and r["mission"] == mission
+                          and r["path"] == path and r.get("trace_t")]
+                if not chosen:
+                    continue
+                fig, ax = plt.subplots(figsize=(8, 4))
+                for r in chosen:
+                    ax.plot(r["trace_t"], np.maximum(np.array(r["trace_err"]) * 100.0, 1e-3), label=r["controller"],
+                            lw=1.0)
+                files.append(_save_log_axes(fig, ax, "t [s]", "position error [cm]",
+                                            f"{mission} ({path}, model 0.8 x truth, {conditions[group]})",
+                                            out / f"{prefix}_{mission}_{path}.png"))
     return files
 
 
@@ -459,9 +582,11 @@ def parse_args(argv):
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="in-process path only")
     p.add_argument("--sweep", action="store_true", help="also run the robustness sweeps")
+    p.add_argument("--wind", action="store_true",
+                   help="also the gusty-day and SIH-drag cases (and, with --sweep, the MAVLink wind and turbulence sweeps)")
     p.add_argument("--sweep-mission", default="circle", help="mission of the sweeps (default circle)")
     p.add_argument("--missions", default=",".join(MISSIONS), help="comma-separated mission names")
-    p.add_argument("--controllers", default="msmc,cascade,geometric",
+    p.add_argument("--controllers", default=DEFAULT_CONTROLLERS,
                    help=f"comma-separated, of {', '.join(VARIANTS)}")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: cores)")
     p.add_argument("--dask", metavar="ADDRESS", default=None, help="run the cases on a dask.distributed scheduler")
@@ -484,11 +609,14 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     paths = ("inprocess",) if args.quick else PATHS
     cases = comparison_cases(args.missions, args.controllers, paths, args.seed)
-    n_compare = len(cases)
+    if args.wind:
+        cases += outdoor_cases(args.missions, args.controllers, paths, args.seed)
     if args.sweep:
-        cases += sweep_cases(args.sweep_mission, args.controllers, args.seed)
+        cases += [c for c in sweep_cases(args.sweep_mission, args.controllers, args.seed, outdoor=args.wind)
+                  if not (args.quick and c.path == "mavlink")]
     rows = run_all(cases, args.workers, args.dask)
-    compare_rows, sweep_rows = rows[:n_compare], rows[n_compare:]
+    compare_rows = [r for r in rows if r["group"] != "sweep"]
+    sweep_rows = [r for r in rows if r["group"] == "sweep"]
     (out / "results.json").write_text(json.dumps(without_traces(rows), indent=1) + "\n")
     title = "Controller comparison" + (" (quick: in-process only)" if args.quick else "")
     (out / "results.md").write_text(results_markdown(compare_rows, sweep_rows, title))
