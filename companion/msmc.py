@@ -56,12 +56,12 @@ class MsmcConfig:
     tilt_max_deg: float = param(45.0, 1.0, 89.0, doc="limit on the tilt of n_d, deg")
     thrust_max: float = param(20.0, 0.1, 10000.0, doc="thrust the vehicle can give, N")
     disturbance_estimation: bool = param(False, doc="adaptive force d_hat (not in the paper)")
-    gamma_disturbance: tuple[float, ...] = param((8.0, 8.0, 0.0), 0.0, 1000.0, length=3,
+    gamma_disturbance: tuple[float, ...] = param((4.0, 4.0, 0.0), 0.0, 1000.0, length=3,
                                                  doc="d_hat_dot = Gamma_d s2, per NED axis, N/m")
     disturbance_max: tuple[float, ...] = param((10.0, 10.0, 5.0), 0.0, 1000.0, length=3,
                                                doc="projection |d_hat_i| <= d_max_i, N")
     drag_estimation: bool = param(False, doc="adaptive linear drag kv_hat (not in the paper)")
-    gamma_drag: float = param(4.0, 0.0, 1000.0, doc="kv_hat_dot = -gamma_v s2^T x_d_dot, kg/m^2")
+    gamma_drag: float = param(2.0, 0.0, 1000.0, doc="kv_hat_dot = -gamma_v s2^T x_d_dot, kg/m^2")
     drag_initial: float = param(0.0, 0.0, 100.0, doc="kv_hat(0), N/(m/s); a fixed model term if not estimated")
     drag_max: float = param(5.0, 0.0, 100.0, doc="projection 0 <= kv_hat <= drag_max, N/(m/s)")
     torque_bias_estimation: bool = param(False, doc="adaptive torque bias tau_hat (not in the paper)")
@@ -350,11 +350,13 @@ def disturbance_error_dynamics(cfg: MsmcConfig, mass: float, drag: float = 0.0, 
 
 
 def disturbance_settling_time(cfg: MsmcConfig, mass: float, drag: float = 0.0, fraction: float = 0.1,
-                              axis: int = 0, inside_boundary_layer: bool = True, horizon: float = 120.0,
-                              dt: float = 1e-3) -> float:
+                              axis: int = 0, inside_boundary_layer: bool = True, first_entry: bool = False,
+                              horizon: float = 120.0, dt: float = 1e-3) -> float:
     """Time [s] after a step in d1 from which |d_hat - d1| <= fraction |step| for good, linearised.
 
     The step response of ``disturbance_error_dynamics`` from (0, 0, -1, 0); inf if not within ``horizon``.
+    ``first_entry``: the first time it gets there instead (outside the boundary layer the robust term
+    turns back into damping as s2 returns into the layer, which cuts the model's overshoot off).
     """
     from scipy.linalg import expm
 
@@ -365,6 +367,8 @@ def disturbance_settling_time(cfg: MsmcConfig, mass: float, drag: float = 0.0, f
         x = step @ x
         if abs(x[2]) > fraction:
             last_outside = k * dt
+        elif first_entry:
+            return k * dt
     return last_outside if last_outside < horizon - dt else math.inf
 
 

@@ -182,25 +182,27 @@ def settling_time(rec, wind, fraction=0.1):
 
 @pytest.mark.parametrize("delta", [0.05, 0.25])
 def test_d_hat_converges_after_a_step_in_wind_in_the_derived_time(delta):
-    """From rest in hover, a step in wind: d_hat is within 10 % of d1 from the time t_10 of the linearised error
-    dynamics on. A small step keeps |s2| inside the robust term's boundary layer (t_10 inside), a large one
-    saturates the term (t_10 outside); both within 15 %. Where they differ, the time of a 3 N step lies between."""
+    """From rest in hover, a step in wind. A step small against m c eta1 keeps |s2| inside the robust term's boundary
+    layer: d_hat is within 10 % of d1 from t_in, the linearised error dynamics' time, within 15 %. Larger steps that
+    stay within the tilt limit mix the regimes: within 10 % by 1.15 max(t_in, t_out) (t_out: the term saturated)."""
     cfg = MsmcConfig(mass_initial=M, inertia_initial=tuple(J), delta=delta, disturbance_estimation=True)
     t_in = disturbance_settling_time(cfg, M)
     t_out = disturbance_settling_time(cfg, M, inside_boundary_layer=False)
     assert 0.3 < t_in < 5.0 and 0.3 < t_out < 5.0
-    for wind, predicted in ((np.array([0.03, -0.01, 0.0]), t_in), (np.array([6.0, -2.0, 0.0]), t_out)):
-        rec = hover_in_wind(cfg, tuple(wind), predicted + 3.0)
-        assert settling_time(rec, wind) == pytest.approx(predicted, rel=0.15)
+    small = np.array([0.03, -0.01, 0.0])
+    rec = hover_in_wind(cfg, tuple(small), t_in + 3.0)
+    assert settling_time(rec, small) == pytest.approx(t_in, rel=0.15)
+    for wind in (np.array([1.0, 0.0, 0.0]), np.array([3.0, -1.0, 0.0])):
+        rec = hover_in_wind(cfg, tuple(wind), max(t_in, t_out) + 3.0)
+        f = rec.signals["thrust_vector"]
+        assert np.degrees(np.arctan2(np.hypot(f[:, 0], f[:, 1]), f[:, 2])).max() < cfg.tilt_max_deg - 1
+        assert settling_time(rec, wind) <= 1.15 * max(t_in, t_out)
         assert np.linalg.norm(rec.position[-1] - [0.0, 0.0, -5.0]) < 0.01
-    wind = np.array([3.0, -1.0, 0.0])
-    rec = hover_in_wind(cfg, tuple(wind), t_out + 3.0)
-    assert 0.85 * min(t_in, t_out) <= settling_time(rec, wind) <= 1.15 * max(t_in, t_out)
 
 
 def test_the_settling_time_falls_with_gamma_d():
     times = [disturbance_settling_time(MsmcConfig(disturbance_estimation=True, gamma_disturbance=(g, g, 0.0)), M)
-             for g in (2.0, 4.0, 8.0)]
+             for g in (1.0, 2.0, 4.0)]
     assert times[0] > times[1] > times[2]
     assert disturbance_settling_time(MsmcConfig(disturbance_estimation=False), M) == np.inf
 
