@@ -51,6 +51,16 @@ def _latency(text: str) -> str:
     return text
 
 
+def _baud(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of bit/s in [50, 10000000], got {text!r}") from None
+    if not 50 <= value <= 10_000_000:
+        raise argparse.ArgumentTypeError(f"must be in [50, 10000000] bit/s, got {text}")
+    return value
+
+
 def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -64,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", required=True, metavar="URL",
                    help="pymavlink connection string: udp:HOST:PORT (listen), udpin:, udpout:, tcp:HOST:PORT, "
                         "or a serial device (/dev/ttyACM0, with --baud)")
-    p.add_argument("--baud", type=int, default=57600, help="serial baud rate (default 57600)")
+    p.add_argument("--baud", type=_baud, default=57600, help="serial baud rate (default 57600)")
     p.add_argument("--mission", default="paper_takeoff_hover_land", metavar="FILE",
                    help="mission TOML file or name in config/missions (default: the paper's take-off, hover, landing)")
     p.add_argument("--config", default=None, metavar="FILE",
@@ -83,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latency-compensation", type=_latency, default=None, metavar="auto|off|SECONDS",
                    help="predict the state over the link latency (default: [link] of the config)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                   help="least severe lines shown and written (default info)")
+    p.add_argument("--log-file", action="store_true",
+                   help="also write the lines, with date and level, to LOG_DIR/<stamp>.log beside the .tlog")
     return p
 
 
@@ -91,9 +105,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from companion.app import Companion, Options
         from companion.config import ConfigError
+        from companion.controllers import companion_controller
         from companion.link import LinkError
         from companion.mission import load_mission
-        from companion.settings import load_settings
+        from companion.settings import DEFAULT_PATH, load_settings
     except Exception as exc:  # a broken installation
         print(f"companion: error: cannot import the companion: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -105,13 +120,15 @@ def main(argv: list[str] | None = None) -> int:
             link = (dataclasses.replace(cfg.link, latency_compensation=mode) if mode in ("auto", "off") else
                     dataclasses.replace(cfg.link, latency_compensation="fixed", latency_s=float(mode)))
             cfg = dataclasses.replace(cfg, link=link)
+        controller = companion_controller(args.controller, gains)
     except ConfigError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    options = Options(connect=args.connect, controller=args.controller, mission_name=args.mission, rate=args.rate, log_dir=args.log_dir,
+    options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=args.log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
-                      live_udp=args.live_udp, quiet=args.quiet)
-    app = Companion(options, cfg, gains, mission)
+                      live_udp=args.live_udp, quiet=args.quiet, log_level=args.log_level, log_file=args.log_file,
+                      config_file=str(args.config) if args.config else f"{DEFAULT_PATH} (default)")
+    app = Companion(options, cfg, controller, mission)
     try:
         return app.run()
     except LinkError as exc:

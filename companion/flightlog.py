@@ -8,31 +8,36 @@ Writes go to a buffer that ``maybe_flush`` empties at least once a second.
 Controller signals: one DEBUG_FLOAT_ARRAY per control step, name "MSMC",
 array_id 1, time_usec = the autopilot's timestamp of the telemetry used [us since
 boot]; ``data`` holds the fields of ``CONTROL_LAYOUT`` in order. Phase changes are
-NAMED_VALUE_FLOAT "phase" with the code of ``companion.flight.PHASE_CODES``;
+NAMED_VALUE_FLOAT "phase" with ``companion.flight.Phase.code``;
 operator lines are STATUSTEXT. All of these come from our own system/component.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
+from companion.px4 import mavlink2
+
 CONTROL_ARRAY_NAME = "MSMC"
 CONTROL_ARRAY_ID = 1
-DEBUG_ARRAY_SIZE = 58
+_DEBUG_ARRAY = mavlink2.MAVLink_debug_float_array_message
+DEBUG_ARRAY_SIZE = _DEBUG_ARRAY.array_lengths[_DEBUG_ARRAY.fieldnames.index("data")]   # floats per record
 
 # (name, width): desired/actual position [m, NED] and velocity [m/s, NED], MRPs (body to NED),
 # sliding variables s1..s4, m_hat [kg], Xi_hat [kg m^2], T_d [N], omega_c [rad/s, FRD, as sent],
 # normalised thrust (as sent), phase code, mission time [s], measured body rate [rad/s],
-# omega_d [rad/s, desired frame], desired yaw [rad], saturation flag, telemetry-to-send latency [ms].
+# omega_d [rad/s, desired frame], desired yaw [rad], saturation flag, telemetry-to-send latency [ms],
+# d_hat [N, NED] and kv_hat [N/(m/s)] (NaN for the baselines), prediction horizon [ms].
 CONTROL_LAYOUT = (
     ("pos_d", 3), ("pos", 3), ("vel_d", 3), ("vel", 3), ("sigma", 3), ("sigma_d", 3),
     ("s1", 3), ("s2", 3), ("s3", 3), ("s4", 3), ("m_hat", 1), ("xi_hat", 3), ("T_d", 1),
     ("omega_c", 3), ("thrust", 1), ("phase", 1), ("t_mission", 1), ("omega", 3), ("omega_d", 3),
-    ("yaw_d", 1), ("saturated", 1), ("latency_ms", 1),
+    ("yaw_d", 1), ("saturated", 1), ("latency_ms", 1), ("d_hat", 3), ("kv_hat", 1), ("horizon_ms", 1),
 )
 CONTROL_INDEX: dict[str, slice] = {}
 _i = 0
@@ -92,10 +97,18 @@ def new_log_path(log_dir: str | Path) -> Path:
 
 
 class ControlRecord:
-    """A reusable float array in ``CONTROL_LAYOUT`` order (no allocation per step)."""
+    """One control step's signals in ``CONTROL_LAYOUT`` order, in a reusable array the size of
+    DEBUG_FLOAT_ARRAY's ``data`` (no allocation per step); unset fields are NaN."""
 
     def __init__(self):
-        self.data = np.zeros(DEBUG_ARRAY_SIZE)
+        self.data = np.full(DEBUG_ARRAY_SIZE, math.nan)
+
+    def clear(self) -> None:
+        self.data[:] = math.nan
 
     def set(self, name: str, value) -> None:
         self.data[CONTROL_INDEX[name]] = value
+
+    def get(self, name: str) -> np.ndarray:
+        """The field ``name`` (a view; length 1 for scalars)."""
+        return self.data[CONTROL_INDEX[name]]

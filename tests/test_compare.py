@@ -139,9 +139,12 @@ def test_vehicle_and_overlay_files_of_the_mavlink_path_load_back(tmp_path):
     vehicle = compare.case_vehicle(case)
     (tmp_path / "v.toml").write_text(compare.vehicle_toml(vehicle))
     assert load_vehicle(tmp_path / "v.toml") == vehicle
+    from fly_mock import companion_config
+
     fields = compare.VARIANTS["msmc_dhat_drag"][2]
-    (tmp_path / "c.toml").write_text("[msmc]\n" + "".join(f"{k} = {compare.toml_value(v)}\n" for k, v in fields.items()))
-    _, gains = load_settings(tmp_path / "c.toml")
+    path = companion_config(tmp_path / "c.toml", "".join(f"{k} = {compare.toml_value(v)}\n" for k, v in fields.items()),
+                            flight_gains=False)
+    _, gains = load_settings(path)
     assert gains.disturbance_estimation and gains.drag_estimation
 
 

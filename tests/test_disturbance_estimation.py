@@ -22,7 +22,10 @@ from sitl_mock.plant import OMEGA, POS, SIGMA, VEL, Plant
 from sitl_mock.vehicle import load_vehicle
 from test_controller import random_reference as reference, state_of
 
-VEHICLE = load_vehicle("default")
+DEFAULT = load_vehicle("default")
+# The paper's rigid body, whatever the default vehicle's lag and drag: the laws are derived for eq. (1).
+VEHICLE = dataclasses.replace(DEFAULT, rotors=dataclasses.replace(DEFAULT.rotors, time_constant=0.0),
+                              aero=dataclasses.replace(DEFAULT.aero, linear_drag=0.0, angular_damping=0.0))
 M, J = VEHICLE.mass, VEHICLE.inertia
 KV = 0.8                                     # linear drag of the test plant, N/(m/s)
 STRONG = dataclasses.replace(

@@ -109,15 +109,14 @@ def test_wind_options_reject_bad_input_in_one_line(tmp_path, tool, argv, message
 
 
 def test_companion_config_overlay_turns_d_hat_on_over_mavlink(tmp_path):
-    """The mock in a 3 N wind: the companion with the paper's law hovers off by about (3 N - m c eta1)/(1 + k1 k2);
-    with ``[msmc] disturbance_estimation = true`` in its --config the offset goes."""
+    """The mock in a 3 N wind: the companion with its flight gains and no d_hat hovers off by about
+    (3 N - m c eta1)/(1 + k1 k2); with ``disturbance_estimation = true`` added to its --config's [msmc] the offset goes."""
     sys.path.insert(0, str(ROOT / "tools"))
-    from fly_mock import fly
+    from fly_mock import companion_config, fly
 
     errors = {}
-    for name, overlay in (("paper", ""), ("dhat", "\n[msmc]\ndisturbance_estimation = true\n")):
-        cfg = tmp_path / f"{name}.toml"
-        cfg.write_text((ROOT / "config" / "companion.toml").read_text() + overlay)
+    for name, overlay in (("paper", ""), ("dhat", "disturbance_estimation = true\n")):
+        cfg = companion_config(tmp_path / f"{name}.toml", overlay)
         flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "none", "--wind", "3,0,0"],
                      ["--config", str(cfg)], log_dir=tmp_path / name)
         assert flight.returncode == 0, flight.stdout + flight.stderr

@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 from companion.cascade import CascadeConfig, RateLoop, torque_scale_of  # noqa: E402
-from companion.controllers import CONTROLLERS, make_controller  # noqa: E402
+from companion.controllers import CONTROLLERS, make_controller, model_mass  # noqa: E402
 from companion.mission import load_mission  # noqa: E402
 from companion.mrp import mrp_to_dcm  # noqa: E402
 from companion.msmc import ControlOutput  # noqa: E402
@@ -127,11 +127,6 @@ class LinkModel:
         self._active: ControlOutput | None = None
         self._predictor = StatePredictor(self.controller_gravity)
 
-    def controller_mass(self) -> float:
-        """The mass [kg] the controller currently believes in (its estimate, or its model)."""
-        m_hat = getattr(self.controller, "m_hat", None)
-        return float(m_hat) if m_hat is not None else float(self.controller.config.mass)
-
     def _idle_output(self, t, state, ref) -> ControlOutput:
         """Zero thrust and rates until the first command arrives (signals shaped as the controller's)."""
         probe = copy.deepcopy(self.controller).step(t, state, ref)
@@ -148,7 +143,7 @@ class LinkModel:
             arrival, sampled, sample = self._states.popleft()
             effective = arrival + self.latency
             if self.compensate:
-                sample = self._predictor.predict(sample, sampled, effective, self.controller_mass())
+                sample = self._predictor.predict(sample, sampled, effective, model_mass(self.controller))
                 out = self.controller.step(effective, sample, self.reference(effective), actuator_saturated)
                 self._predictor.record(effective, out.omega_c, out.thrust)
             else:
@@ -255,7 +250,7 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     import tempfile
 
     from companion.mrp import mrp_relative
-    from fly_mock import fly
+    from fly_mock import companion_config, fly
 
     vehicle = case_vehicle(case)
     mass = vehicle.mass * (1.0 + case.mass_error)
@@ -263,10 +258,9 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     name, _, fields = VARIANTS[case.controller]
     with tempfile.TemporaryDirectory(prefix="compare_mavlink_") as tmp:
         tmp = Path(tmp)
-        cfg = tmp / "companion.toml"
         overlay = {"mass_initial": mass, "inertia_initial": inertia, **fields}
-        cfg.write_text((ROOT / "config" / "companion.toml").read_text() + "\n[msmc]\n"
-                       + "".join(f"{k} = {toml_value(v)}\n" for k, v in overlay.items()))
+        cfg = companion_config(tmp / "companion.toml", "".join(f"{k} = {toml_value(v)}\n" for k, v in overlay.items()),
+                               flight_gains=False)
         vehicle_file = tmp / "vehicle.toml"
         vehicle_file.write_text(vehicle_toml(vehicle))
         mock_args = ["--lockstep", "--lockstep-period", repr(1.0 / MAVLINK_RATE_HZ), "--latency", repr(case.latency_s),

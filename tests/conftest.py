@@ -1,0 +1,51 @@
+"""Shared fixtures: mocks started as subprocesses, companion configuration files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mavlink_helpers import start_mock  # puts tools/ on the path
+
+from fly_mock import companion_config  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def mock_factory():
+    """``mock_factory(*cli_args, instance=N) -> MockHandle``; every mock is stopped after the test."""
+    handles = []
+
+    def factory(*args: str, instance: int = 0):
+        handle = start_mock(*args, instance=instance)
+        handles.append(handle)
+        return handle
+
+    yield factory
+    for h in handles:
+        h.stop()
+        h.log_path.unlink(missing_ok=True)
+
+
+@pytest.fixture
+def companion_toml(tmp_path):
+    """``companion_toml(msmc="", replace=((old, new), ...), append="", flight_gains=False) -> Path``:
+    config/companion.toml with text replacements (each must match), extra text and [msmc] keys, as a
+    new file. By default the MSMC flies the paper's gains (config/controller.toml): the mock tests
+    reproduce the paper over MAVLink; ``flight_gains=True`` keeps the companion's gains for PX4."""
+    count = 0
+
+    def make(msmc: str = "", replace=(), append: str = "", flight_gains: bool = False) -> Path:
+        nonlocal count
+        count += 1
+        path = companion_config(tmp_path / f"companion_{count}.toml", msmc, flight_gains=flight_gains)
+        text = path.read_text()
+        for old, new in replace:
+            assert old in text, old
+            text = text.replace(old, new, 1)
+        path.write_text(text + append)
+        return path
+
+    return make
