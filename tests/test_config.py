@@ -50,3 +50,16 @@ def test_bad_vehicle_files(tmp_path, body, fragment):
 def test_missing_file_is_one_line():
     with pytest.raises(ConfigError, match="no such file"):
         load_vehicle("/nonexistent/vehicle.toml")
+
+
+def test_mocap_companion_config_differs_only_in_gains_and_velocity_filter():
+    """config/companion_mocap.toml is config/companion.toml for a mocap-grade estimate: the same
+    vehicle, limits, geofence, link and flight sequence; only [msmc] and the velocity filter differ."""
+    import tomllib
+    from companion.config import CONFIG_DIR
+    gps = tomllib.loads((CONFIG_DIR / "companion.toml").read_text())
+    mocap = tomllib.loads((CONFIG_DIR / "companion_mocap.toml").read_text())
+    for table in (gps, mocap):
+        table.pop("msmc")
+        table["telemetry"].pop("velocity_from_position_s")
+    assert gps == mocap
