@@ -7,9 +7,11 @@
 
 The PX4 build is found through ``PX4_SITL`` (the path of a ``px4-sitl`` script, see
 ``../shared/px4-sitl/README.md``), else ``../shared/px4-sitl/px4-sitl`` beside the checkout.
-Instance N uses PX4's ports: onboard link 14580+N -> 14540+N, GCS link 18570+N -> 14550,
-SIH display 19450+N -> 19410+N, system id N+1. Instances are reserved with a lock file, so
-concurrent processes never pick the same one.
+Instance N uses PX4's ports: onboard link 14580+N -> 14540+N (-> 14549, shared, for N > 9:
+px4-rc.mavlink), GCS link 18570+N -> 14550, SIH display 19450+N -> 19410+N, system id N+1.
+Instances are reserved with a lock file, so concurrent processes never pick the same one.
+Above instance 9 a client reaches the onboard link by sending to 14580+N first (``connect``
+is ``udpout:``): PX4 then answers the client's own address.
 """
 
 from __future__ import annotations
@@ -51,15 +53,24 @@ def missing_reason() -> str:
             f"looked for {os.environ.get(ENV_VAR) or DEFAULT_SCRIPT})")
 
 
+SHARED_ONBOARD_REMOTE = 14549
+
+
 def instance_ports(instance: int) -> dict[str, int]:
-    """PX4's UDP ports of SITL instance ``instance`` (px4-rc.mavlink, SIH display)."""
-    return {"onboard_local": 14580 + instance, "onboard_remote": 14540 + instance,
+    """PX4's UDP ports of SITL instance ``instance`` (px4-rc.mavlink, SIH display).
+
+    Instances above 9 all send their onboard link to 14549 until a client's datagram arrives.
+    """
+    onboard_remote = 14540 + instance if instance <= 9 else SHARED_ONBOARD_REMOTE
+    return {"onboard_local": 14580 + instance, "onboard_remote": onboard_remote,
             "gcs_local": 18570 + instance, "display_local": 19450 + instance,
             "display_remote": 19410 + instance}
 
 
 def _ports_free(instance: int) -> bool:
-    for port in instance_ports(instance).values():
+    for name, port in instance_ports(instance).items():
+        if port == SHARED_ONBOARD_REMOTE and name == "onboard_remote":
+            continue
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.bind(("0.0.0.0", port))
@@ -107,8 +118,14 @@ class Px4Sitl:
 
     @property
     def connect(self) -> str:
-        """The companion's connection string for PX4's onboard link."""
-        return f"udpin:127.0.0.1:{self.ports['onboard_remote']}"
+        """The companion's connection string for PX4's onboard link.
+
+        Instances 0-9 send to their own 14540+N; above 9 the client sends first to 14580+N
+        (the companion sends heartbeats at once) and PX4 answers the client's address.
+        """
+        if self.instance <= 9:
+            return f"udpin:127.0.0.1:{self.ports['onboard_remote']}"
+        return f"udpout:127.0.0.1:{self.ports['onboard_local']}"
 
     @property
     def log_text(self) -> str:
@@ -183,7 +200,8 @@ def geodetic_to_ned(lat_deg, lon_deg, alt_m, lat0_deg: float, lon0_deg: float, a
 @dataclass
 class TruthTrace:
     """SIH's ground truth as arrays: wall time of receipt [unix s], NED position [m] relative to the
-    first sample, NED velocity [m/s], attitude quaternion w-x-y-z (body FRD -> NED), body rates [rad/s]."""
+    first sample, NED velocity [m/s], attitude quaternion w-x-y-z (body FRD -> NED), body rates [rad/s],
+    and the message's own ``time_usec`` (0 from PX4; the mock's simulation time)."""
 
     time: np.ndarray
     position: np.ndarray
@@ -191,6 +209,7 @@ class TruthTrace:
     q: np.ndarray
     omega: np.ndarray
     origin: tuple[float, float, float]
+    time_usec: np.ndarray = None
 
     def __len__(self) -> int:
         return self.time.size
@@ -239,12 +258,12 @@ class TruthRecorder:
                 if msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
                     self._rows.append((now, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 1e-2,
                                        msg.vy * 1e-2, msg.vz * 1e-2, *msg.attitude_quaternion, msg.rollspeed,
-                                       msg.pitchspeed, msg.yawspeed))
+                                       msg.pitchspeed, msg.yawspeed, msg.time_usec))
 
     def trace(self, origin: tuple[float, float, float] | None = None) -> TruthTrace:
         """Everything recorded so far; positions relative to ``origin`` (lat, lon, alt) or the first sample."""
-        rows = np.array(self._rows, dtype=float).reshape(-1, 14)
+        rows = np.array(self._rows, dtype=float).reshape(-1, 15)
         if origin is None:
             origin = tuple(rows[0, 1:4]) if len(rows) else (0.0, 0.0, 0.0)
         pos = geodetic_to_ned(rows[:, 1], rows[:, 2], rows[:, 3], *origin) if len(rows) else np.zeros((0, 3))
-        return TruthTrace(rows[:, 0], pos, rows[:, 4:7], rows[:, 7:11], rows[:, 11:14], origin)
+        return TruthTrace(rows[:, 0], pos, rows[:, 4:7], rows[:, 7:11], rows[:, 11:14], origin, rows[:, 14])
