@@ -6,6 +6,7 @@ Times are simulation seconds; outgoing timestamps are derived from them.
 
 from __future__ import annotations
 
+import inspect
 import math
 import socket
 import struct
@@ -13,6 +14,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from fastcrc import crc16
 from pymavlink.dialects.v20 import common as mavlink2
 
 MAX_DATAGRAM = 2048
@@ -25,8 +27,73 @@ PX4_CAPABILITIES = (mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink2.MA
                     | mavlink2.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                     | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 PX4_VERSION = (1, 16, 0, 0)
+# Messages PX4 sends that pymavlink's common dialect cannot encode: name -> (id, CRC extra). The CRC
+# extras are those of the frames real PX4 SITL sends (checked against its CRCs).
+RAW_MESSAGES = {"LINK_NODE_STATUS": (8, 117), "TIME_ESTIMATE_TO_TARGET": (380, 232),
+                "CURRENT_EVENT_SEQUENCE": (411, 106), "CURRENT_MODE": (436, 193)}
 MSG_IDS = {name[len("MAVLINK_MSG_ID_"):]: value for name, value in vars(mavlink2).items()
            if name.startswith("MAVLINK_MSG_ID_")}
+MSG_IDS.update({name: mid for name, (mid, _) in RAW_MESSAGES.items()})
+
+
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+def frame(mav, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
+    """A MAVLink 2 frame of ``payload`` from ``mav``'s system, component and sequence number (as pymavlink packs)."""
+    payload = payload.rstrip(b"\0") or b"\0"
+    body = _HEADER.pack(0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
+                        msg_id >> 16) + payload
+    crc = crc16.mcrf4xx(bytes((crc_extra,)), crc16.mcrf4xx(body[1:], 0xFFFF))
+    return body + _CRC.pack(crc)
+
+
+class Encoder:
+    """Packs one common-dialect message from its fields in pymavlink's ``*_encode`` order (trailing
+    extension fields may be left out, as there), without building a pymavlink message."""
+
+    def __init__(self, name: str):
+        cls = getattr(mavlink2, f"MAVLink_{name.lower()}_message")
+        self.msg_id, self.crc_extra, self.struct = cls.id, cls.crc_extra, cls.unpacker
+        self.orders = list(cls.orders)
+        self.lengths = [cls.array_lengths[w] for w in self.orders]
+        self.direct = self.orders == list(range(len(self.orders))) and not any(self.lengths)
+        signature = inspect.signature(getattr(mavlink2.MAVLink, f"{name.lower()}_encode"))
+        self.defaults = [p.default for p in list(signature.parameters.values())[1:]]
+
+    def payload(self, fields) -> bytes:
+        if len(fields) < len(self.defaults):
+            fields = (*fields, *self.defaults[len(fields):])
+        if self.direct:
+            return self.struct.pack(*fields)
+        wire = [None] * len(self.orders)
+        for value, position, length in zip(fields, self.orders, self.lengths):
+            wire[position] = (value, length)
+        flat = []
+        for value, length in wire:
+            if length:
+                flat.extend(value)
+            else:
+                flat.append(value)
+        return self.struct.pack(*flat)
+
+
+ENCODERS = {name: Encoder(name) for name in (
+    "ATTITUDE", "ATTITUDE_QUATERNION", "ODOMETRY", "HIGHRES_IMU", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+    "ATTITUDE_TARGET", "SERVO_OUTPUT_RAW", "POSITION_TARGET_LOCAL_NED", "HIL_STATE_QUATERNION", "TIMESYNC",
+    "ALTITUDE", "VFR_HUD", "HEARTBEAT", "EXTENDED_SYS_STATE", "SYS_STATUS")}
+
+
+class RawMessage:
+    """A MAVLink 2 message given by name (``RAW_MESSAGES``) and payload bytes; ``pack`` frames it."""
+
+    def __init__(self, name: str, payload: bytes):
+        self.msg_id, self.crc_extra = RAW_MESSAGES[name]
+        self.payload = payload
+
+    def pack(self, mav) -> bytes:
+        return frame(mav, self.msg_id, self.crc_extra, self.payload)
 
 
 @dataclass
@@ -126,16 +193,31 @@ class Link:
             out.append(self.inbox.popleft()[1])
         return out
 
-    def send(self, msg, now: float) -> None:
-        """Encode and send ``msg`` now or after the link's latency, subject to loss/blackout."""
+    def _passes(self, now: float) -> bool:
+        """False if the link's blackout or outgoing loss swallows the next message."""
         f = self.faults
         if f.blackouts and f.blacked_out(now):
             self.counters["blacked_out"] += 1
-            return
+            return False
         if f.loss_out > 0.0 and f.rng.random() < f.loss_out:
             self.counters["dropped_out"] += 1
-            return
-        data = msg.pack(self.mav)
+            return False
+        return True
+
+    def send(self, msg, now: float) -> None:
+        """Encode and send ``msg`` (pymavlink or ``RawMessage``) now or after the link's latency."""
+        if self._passes(now):
+            self._deliver(msg.pack(self.mav), now)
+
+    def send_fields(self, name: str, now: float, *fields) -> None:
+        """Send common-dialect message ``name`` from its ``*_encode`` fields through ``ENCODERS``."""
+        if self._passes(now):
+            enc = ENCODERS[name]
+            self._deliver(frame(self.mav, enc.msg_id, enc.crc_extra, enc.payload(fields)), now)
+
+    def _deliver(self, data: bytes, now: float) -> None:
+        self.mav.seq = (self.mav.seq + 1) % 256
+        f = self.faults
         if f.latency > 0.0:
             self.outbox.append((now + f.latency, data))
             return
@@ -186,7 +268,7 @@ def decode_param_id(param_id) -> str:
 # --------------------------------------------------------------------------- encoders
 
 def send_heartbeat(link: Link, now: float, mav_type: int, base_mode: int, custom_mode: int, status: int):
-    link.send(link.mav.heartbeat_encode(mav_type, mavlink2.MAV_AUTOPILOT_PX4, base_mode, custom_mode, status, 3), now)
+    link.send_fields("HEARTBEAT", now, mav_type, mavlink2.MAV_AUTOPILOT_PX4, base_mode, custom_mode, status, 3)
 
 
 def send_command_ack(link: Link, now: float, command: int, result: int, target_system: int, target_component: int):
@@ -203,16 +285,16 @@ def send_statustext(link: Link, now: float, severity: int, text: str, chunk_id: 
 
 
 def send_attitude(link: Link, now: float, euler, omega):
-    link.send(link.mav.attitude_encode(boot_ms(now), euler[0], euler[1], euler[2], omega[0], omega[1], omega[2]), now)
+    link.send_fields("ATTITUDE", now, boot_ms(now), euler[0], euler[1], euler[2], omega[0], omega[1], omega[2])
 
 
 def send_attitude_quaternion(link: Link, now: float, q, omega):
-    link.send(link.mav.attitude_quaternion_encode(boot_ms(now), q[0], q[1], q[2], q[3], omega[0], omega[1], omega[2],
-                                                  [0.0, 0.0, 0.0, 0.0]), now)
+    link.send_fields("ATTITUDE_QUATERNION", now, boot_ms(now), q[0], q[1], q[2], q[3], omega[0], omega[1], omega[2],
+                     [0.0, 0.0, 0.0, 0.0])
 
 
 def send_local_position_ned(link: Link, now: float, pos, vel):
-    link.send(link.mav.local_position_ned_encode(boot_ms(now), pos[0], pos[1], pos[2], vel[0], vel[1], vel[2]), now)
+    link.send_fields("LOCAL_POSITION_NED", now, boot_ms(now), pos[0], pos[1], pos[2], vel[0], vel[1], vel[2])
 
 
 def send_odometry(link: Link, now: float, pos, q, vel, omega, pos_var: float, vel_var: float, att_var: float):
@@ -222,24 +304,23 @@ def send_odometry(link: Link, now: float, pos, q, vel, omega, pos_var: float, ve
     for k, idx in enumerate((0, 6, 11, 15, 18, 20)):
         pose_cov[idx] = pos_var if k < 3 else att_var
         vel_cov[idx] = vel_var if k < 3 else att_var
-    link.send(link.mav.odometry_encode(
-        boot_us(now), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_NED, pos[0], pos[1], pos[2],
-        [q[0], q[1], q[2], q[3]], vel[0], vel[1], vel[2], omega[0], omega[1], omega[2], pose_cov, vel_cov, 0,
-        mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100), now)
+    link.send_fields("ODOMETRY", now, boot_us(now), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_NED, pos[0],
+                     pos[1], pos[2], [q[0], q[1], q[2], q[3]], vel[0], vel[1], vel[2], omega[0], omega[1], omega[2],
+                     pose_cov, vel_cov, 0, mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
 
 
 def send_highres_imu(link: Link, now: float, accel, gyro, mag, pressure_hpa: float, altitude: float):
-    link.send(link.mav.highres_imu_encode(boot_us(now), accel[0], accel[1], accel[2], gyro[0], gyro[1], gyro[2],
-                                          mag[0], mag[1], mag[2], pressure_hpa, 0.0, altitude, 25.0, 0x1FFF, 0), now)
+    link.send_fields("HIGHRES_IMU", now, boot_us(now), accel[0], accel[1], accel[2], gyro[0], gyro[1], gyro[2], mag[0],
+                     mag[1], mag[2], pressure_hpa, 0.0, altitude, 25.0, 0x1FFF, 0)
 
 
 def send_attitude_target(link: Link, now: float, q, rates, thrust: float):
-    link.send(link.mav.attitude_target_encode(boot_ms(now), 0, [q[0], q[1], q[2], q[3]], rates[0], rates[1],
-                                              rates[2], thrust), now)
+    link.send_fields("ATTITUDE_TARGET", now, boot_ms(now), 0, [q[0], q[1], q[2], q[3]], rates[0], rates[1], rates[2],
+                     thrust)
 
 
 def send_extended_sys_state(link: Link, now: float, landed_state: int):
-    link.send(link.mav.extended_sys_state_encode(mavlink2.MAV_VTOL_STATE_UNDEFINED, landed_state), now)
+    link.send_fields("EXTENDED_SYS_STATE", now, mavlink2.MAV_VTOL_STATE_UNDEFINED, landed_state)
 
 
 SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
@@ -255,8 +336,7 @@ def send_sys_status(link: Link, now: float, armable: bool, voltage_mv: int, rema
     """SYS_STATUS; the PREARM_CHECK health bit is set when the current mode can arm (as PX4)."""
     present = SENSORS | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
     health = SENSORS | (mavlink2.MAV_SYS_STATUS_PREARM_CHECK if armable else 0)
-    link.send(link.mav.sys_status_encode(present, present, health, 200, voltage_mv, -1, remaining, 0, 0, 0, 0, 0, 0),
-              now)
+    link.send_fields("SYS_STATUS", now, present, present, health, 200, voltage_mv, -1, remaining, 0, 0, 0, 0, 0, 0)
 
 
 def send_battery_status(link: Link, now: float, voltage_mv: int, remaining: int):
@@ -272,8 +352,8 @@ def send_system_time(link: Link, now: float, unix_us: int):
 def send_global_position_int(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: float, rel_alt_m: float,
                              vel, yaw: float):
     hdg = int(round(math.degrees(yaw) % 360.0 * 100.0)) % 36000
-    link.send(link.mav.global_position_int_encode(boot_ms(now), lat_e7, lon_e7, int(alt_m * 1000), int(rel_alt_m * 1000),
-                                                  _cm(vel[0]), _cm(vel[1]), _cm(vel[2]), hdg), now)
+    link.send_fields("GLOBAL_POSITION_INT", now, boot_ms(now), lat_e7, lon_e7, int(alt_m * 1000), int(rel_alt_m * 1000),
+                     _cm(vel[0]), _cm(vel[1]), _cm(vel[2]), hdg)
 
 
 def _cm(v: float) -> int:
@@ -286,15 +366,15 @@ def send_home_position(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: 
 
 
 def send_timesync(link: Link, now: float, tc1: int, ts1: int):
-    link.send(link.mav.timesync_encode(tc1, ts1), now)
+    link.send_fields("TIMESYNC", now, tc1, ts1)
 
 
 def send_vfr_hud(link: Link, now: float, groundspeed: float, heading_deg: int, throttle: int, alt: float, climb: float):
-    link.send(link.mav.vfr_hud_encode(groundspeed, groundspeed, heading_deg, throttle, alt, climb), now)
+    link.send_fields("VFR_HUD", now, groundspeed, groundspeed, heading_deg, throttle, alt, climb)
 
 
 def send_altitude(link: Link, now: float, amsl: float, local_up: float, relative: float):
-    link.send(link.mav.altitude_encode(boot_us(now), amsl, amsl, local_up, relative, math.nan, math.nan), now)
+    link.send_fields("ALTITUDE", now, boot_us(now), amsl, amsl, local_up, relative, math.nan, math.nan)
 
 
 def send_gps_raw_int(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: float, vel, yaw: float):
@@ -306,13 +386,12 @@ def send_gps_raw_int(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: fl
 
 def send_servo_output_raw(link: Link, now: float, rotors):
     pwm = [int(1000 + 1000 * min(max(u, 0.0), 1.0)) for u in rotors] + [0] * 4
-    link.send(link.mav.servo_output_raw_encode(boot_us(now) & 0xFFFFFFFF, 0, *pwm), now)
+    link.send_fields("SERVO_OUTPUT_RAW", now, boot_us(now) & 0xFFFFFFFF, 0, *pwm)
 
 
 def send_position_target_local_ned(link: Link, now: float, pos, vel, yaw: float):
-    link.send(link.mav.position_target_local_ned_encode(boot_ms(now), mavlink2.MAV_FRAME_LOCAL_NED, 0b0000_1101_1100_0000,
-                                                        pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], 0, 0, 0, yaw, 0),
-              now)
+    link.send_fields("POSITION_TARGET_LOCAL_NED", now, boot_ms(now), mavlink2.MAV_FRAME_LOCAL_NED,
+                     0b0000_1101_1100_0000, pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], 0, 0, 0, yaw, 0)
 
 
 def send_autopilot_version(link: Link, now: float, uid: int):
@@ -335,3 +414,83 @@ def send_param_value(link: Link, now: float, name: str, value: float, kind: int,
     else:
         wire = float(value)
     link.send(link.mav.param_value_encode(name.encode("ascii"), wire, kind, count, index & 0xFFFF), now)
+
+
+def send_hil_state_quaternion(link: Link, now: float, q, omega, lat_e7: int, lon_e7: int, alt_m: float, vel,
+                              accel_body):
+    """SIH's ground truth as PX4's display link sends it (PX4 leaves time_usec 0; the mock's simulation time)."""
+    link.send_fields("HIL_STATE_QUATERNION", now, boot_us(now), [q[0], q[1], q[2], q[3]], omega[0], omega[1], omega[2],
+                     lat_e7, lon_e7, int(alt_m * 1000), _cm(vel[0]), _cm(vel[1]), _cm(vel[2]), 0, 0, *(max(-32768,
+                     min(32767, int(a * 1000 / 9.80665))) for a in accel_body))
+
+
+def send_estimator_status(link: Link, now: float, pos_horiz_accuracy: float, pos_vert_accuracy: float):
+    """ESTIMATOR_STATUS: attitude, velocity, position and height solutions good (flags 0x33F), ratios small."""
+    link.send(link.mav.estimator_status_encode(boot_us(now), 0x33F, 0.05, 0.05, 0.05, 0.05, 0.0, 0.0,
+                                               pos_horiz_accuracy, pos_vert_accuracy), now)
+
+
+def send_distance_sensor(link: Link, now: float, distance_m: float, max_m: float):
+    """DISTANCE_SENSOR of SIH's downward range finder (orientation 25 = down)."""
+    current = distance_m if 0.0 <= distance_m <= max_m else 655.35      # NaN (out of range) as PX4: 65535 cm
+    link.send(link.mav.distance_sensor_encode(boot_ms(now), 0, int(max_m * 100), int(round(current * 100)),
+                                              mavlink2.MAV_DISTANCE_SENSOR_LASER, 0,
+                                              mavlink2.MAV_SENSOR_ROTATION_PITCH_270, 0), now)
+
+
+def send_scaled_pressure(link: Link, now: float, pressure_hpa: float):
+    link.send(link.mav.scaled_pressure_encode(boot_ms(now), pressure_hpa, 0.0, 2500), now)
+
+
+def send_ping(link: Link, now: float, seq: int):
+    """PX4's own 1 Hz PING request to everyone on the link."""
+    link.send(link.mav.ping_encode(boot_us(now), seq & 0xFFFFFFFF, 0, 0), now)
+
+
+def send_mission_current(link: Link, now: float):
+    link.send(link.mav.mission_current_encode(0, 0, mavlink2.MISSION_STATE_NO_MISSION, 0), now)
+
+
+def send_vibration(link: Link, now: float, vibration):
+    link.send(link.mav.vibration_encode(boot_us(now), vibration[0], vibration[1], vibration[2], 0, 0, 0), now)
+
+
+def send_open_drone_id_location(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: float, height_m: float,
+                                vel, heading_deg: float):
+    speed = int(min(254, math.hypot(vel[0], vel[1]) * 4))
+    climb = int(max(-62, min(62, -vel[2] * 2)))
+    link.send(link.mav.open_drone_id_location_encode(
+        0, 0, [0] * 20, mavlink2.MAV_ODID_STATUS_AIRBORNE if height_m > 0.5 else mavlink2.MAV_ODID_STATUS_GROUND,
+        int(heading_deg) % 360, speed, climb, lat_e7, lon_e7, alt_m, alt_m, mavlink2.MAV_ODID_HEIGHT_REF_OVER_TAKEOFF,
+        height_m, mavlink2.MAV_ODID_HOR_ACC_3_METER, mavlink2.MAV_ODID_VER_ACC_3_METER,
+        mavlink2.MAV_ODID_VER_ACC_3_METER, mavlink2.MAV_ODID_SPEED_ACC_1_METERS_PER_SECOND, (now % 3600.0),
+        mavlink2.MAV_ODID_TIME_ACC_0_1_SECOND), now)
+
+
+def send_open_drone_id_system(link: Link, now: float, lat_e7: int, lon_e7: int, alt_m: float, unix_s: float):
+    link.send(link.mav.open_drone_id_system_encode(
+        0, 0, [0] * 20, mavlink2.MAV_ODID_OPERATOR_LOCATION_TYPE_TAKEOFF, mavlink2.MAV_ODID_CLASSIFICATION_TYPE_EU,
+        lat_e7, lon_e7, 1, 0, -1000.0, -1000.0, mavlink2.MAV_ODID_CATEGORY_EU_UNDECLARED,
+        mavlink2.MAV_ODID_CLASS_EU_UNDECLARED, alt_m, int(max(0.0, unix_s - 1546300800))), now)
+
+
+def send_link_node_status(link: Link, now: float):
+    """LINK_NODE_STATUS (id 8, not in the common dialect) from the link's counters."""
+    c = link.counters
+    payload = struct.pack("<QIIIIIHHHBB", int(now * 1000), 0, 0, c["sent"] & 0xFFFFFFFF,
+                          c["messages"] & 0xFFFFFFFF, 0, min(c["malformed"] + c["bad_crc"], 0xFFFF), 0, 0, 100, 100)
+    link.send(RawMessage("LINK_NODE_STATUS", payload), now)
+
+
+def send_time_estimate_to_target(link: Link, now: float):
+    """TIME_ESTIMATE_TO_TARGET (id 380) as PX4 sends it without a mission: 0 and -1s."""
+    link.send(RawMessage("TIME_ESTIMATE_TO_TARGET", struct.pack("<iiiii", 0, -1, -1, -1, -1)), now)
+
+
+def send_current_event_sequence(link: Link, now: float, sequence: int):
+    link.send(RawMessage("CURRENT_EVENT_SEQUENCE", struct.pack("<HB", sequence & 0xFFFF, 0)), now)
+
+
+def send_current_mode(link: Link, now: float, custom_mode: int, intended_custom_mode: int):
+    """CURRENT_MODE (id 436): the mode and the mode the user intended (they differ in a failsafe)."""
+    link.send(RawMessage("CURRENT_MODE", struct.pack("<IIB", custom_mode, intended_custom_mode, 0)), now)

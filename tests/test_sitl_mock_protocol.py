@@ -134,3 +134,57 @@ def test_timesync_reply_in_boot_nanoseconds(mock):
     assert reply.tc1 > 0 and own.ts1 > 0
     att = c.recv("ATTITUDE", 5)
     assert abs(reply.tc1 * 1e-9 - att.time_boot_ms * 1e-3) < 2.0
+
+
+def test_fast_encoders_frame_as_pymavlink_does():
+    """The mock's direct encoders give byte-identical frames to pymavlink's, with running sequence numbers."""
+    import numpy as np
+    from sitl_mock import mavlink_io as mio
+
+    class Capture:
+        def __init__(self):
+            self.mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=1)
+            self.frames = []
+            self.faults = mio.Faults()
+            self.counters = dict(sent=0, messages=3, malformed=0, bad_crc=0)
+
+        def _passes(self, now):
+            return True
+
+        def _deliver(self, data, now):
+            self.frames.append(data)
+            self.mav.seq = (self.mav.seq + 1) % 256
+
+    link = Capture()
+    link.send_fields = lambda name, now, *fields: mio.Link.send_fields(link, name, now, *fields)
+    link.send = lambda msg, now: mio.Link.send(link, msg, now)
+    v3, q = np.array([0.1, -0.2, 0.3]), np.array([0.9, 0.1, -0.2, 0.37])
+    mio.send_heartbeat(link, 1.0, 2, 129, 393216, 4)
+    mio.send_attitude(link, 1.0, v3, v3)
+    mio.send_attitude_quaternion(link, 1.0, q, v3)
+    mio.send_local_position_ned(link, 1.0, v3, v3)
+    mio.send_odometry(link, 1.0, v3, q, v3, v3, 0.04, 0.01, 1e-4)
+    mio.send_highres_imu(link, 1.0, v3, v3, v3, 950.0, 500.0)
+    mio.send_attitude_target(link, 1.0, q, v3, 0.5)
+    mio.send_extended_sys_state(link, 1.0, 2)
+    mio.send_sys_status(link, 1.0, True, 16200, 100)
+    mio.send_global_position_int(link, 1.0, 473977420, 85455940, 490.0, 1.0, v3, 0.5)
+    mio.send_timesync(link, 1.0, 0, 123)
+    mio.send_vfr_hud(link, 1.0, 1.0, 90, 50, 490.0, 0.5)
+    mio.send_altitude(link, 1.0, 490.0, 1.0, 1.0)
+    mio.send_servo_output_raw(link, 1.0, [0.5, 0.5, 0.6, 0.4])
+    mio.send_position_target_local_ned(link, 1.0, v3, v3, 0.3)
+    mio.send_hil_state_quaternion(link, 1.0, q, v3, 473977420, 85455940, 490.0, v3, v3)
+    mio.send_current_mode(link, 1.0, 393216, 393216)
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    again = mavlink2.MAVLink(None, srcSystem=7, srcComponent=1)
+    for seq, data in enumerate(link.frames):
+        msgs = parser.parse_buffer(data) or []
+        assert len(msgs) == 1, data
+        if data[7] | data[8] << 8 | data[9] << 16 == 436:       # CURRENT_MODE: not in pymavlink's common dialect
+            assert msgs[0].get_type() == "UNKNOWN_436"
+            continue
+        assert msgs[0].get_type() != "BAD_DATA" and data[4] == seq
+        again.seq = seq
+        assert msgs[0].pack(again) == data, msgs[0].get_type()
