@@ -82,9 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-remote-port", type=port, default=14550, help="GCS link sends to this port (14550)")
     p.add_argument("--onboard-port", type=port, help="local UDP port of the onboard link (default 14580+N)")
     p.add_argument("--onboard-remote-port", type=port, help="onboard link sends to this port (default 14540+N)")
-    p.add_argument("--remote-host", default="127.0.0.1", help="host both links send to until latched")
+    p.add_argument("--display-port", type=port, help="local UDP port of SIH's display link (default 19450+N)")
+    p.add_argument("--display-remote-port", type=port,
+                   help="the display link sends SIH's truth (HIL_STATE_QUATERNION) to this port (default 19410+N)")
+    p.add_argument("--remote-host", default="127.0.0.1", help="host the links send to until latched")
     p.add_argument("--bind", default="0.0.0.0", help="address the links bind to")
-    p.add_argument("--vehicle", default="default", help="vehicle file or preset name (default, sih)")
+    p.add_argument("--vehicle", default="default",
+                   help="vehicle file or preset: default (PX4's SIH quad as measured) or paper (the paper's ideal)")
     p.add_argument("--disturbance", choices=MODELS, default="paper", help="disturbance model (default paper)")
     p.add_argument("--speed", type=_number(0.01, 1000.0), default=1.0, help="simulation clock / wall clock")
     p.add_argument("--lockstep", action="store_true", help="advance one period per received setpoint")
@@ -132,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
 
     opt = Options(instance=args.instance, gcs_port=args.gcs_port, gcs_remote_port=args.gcs_remote_port,
                   onboard_port=args.onboard_port, onboard_remote_port=args.onboard_remote_port,
+                  display_port=args.display_port, display_remote_port=args.display_remote_port,
                   remote_host=args.remote_host, bind_host=args.bind, vehicle=vehicle, disturbance=args.disturbance,
                   speed=args.speed, lockstep=args.lockstep, lockstep_period=args.lockstep_period,
                   lockstep_grace=args.lockstep_grace, seed=args.seed, quiet=args.quiet,
@@ -146,11 +151,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     signal.signal(signal.SIGTERM, _terminate)
     if not args.quiet:
-        g, o = server.links
+        g, o, d = server.links
         mode = "lockstep" if args.lockstep else f"speed {args.speed:g}"
         print(f"[sitl_mock] PX4 SITL stand-in: system {server.sysid}, vehicle {vehicle.name}, disturbance "
               f"{args.disturbance}, {mode}; GCS link udp {g.local_port} -> {g.remote[0]}:{g.remote[1]}, "
-              f"onboard link udp {o.local_port} -> {o.remote[0]}:{o.remote[1]}", flush=True)
+              f"onboard link udp {o.local_port} -> {o.remote[0]}:{o.remote[1]}, "
+              f"SIH display (truth) udp {d.local_port} -> {d.remote[0]}:{d.remote[1]}", flush=True)
     try:
         server.run()
     except KeyboardInterrupt:

@@ -26,7 +26,6 @@ SQRT1_2 = 0.7071067811865476
 ROLL_SIGN = np.array([-1.0, 1.0, 1.0, -1.0])
 PITCH_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
 YAW_SIGN = np.array([1.0, 1.0, -1.0, -1.0])
-DGYRO_CUTOFF_HZ = 20.0
 THRUST_XY_MARGIN = 0.3      # MPC_THR_XY_MARG
 
 
@@ -40,7 +39,7 @@ def rate_gains(params) -> np.ndarray:
         g[RG_D + axis] = k * params[f"MC_{name}_D"]
         g[RG_FF + axis] = params[f"MC_{name}_FF"]
         g[RG_LIM + axis] = params[f"MC_{lim}_INT_LIM"]
-    g[RG_DGYRO_HZ] = DGYRO_CUTOFF_HZ
+    g[RG_DGYRO_HZ] = params["IMU_DGYRO_CUTOFF"]
     g[RG_YAW_TQ_HZ] = params["MC_YAW_TQ_CUTOFF"]
     return g
 

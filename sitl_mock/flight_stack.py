@@ -1,8 +1,9 @@
 """A small PX4-like flight stack: commander, failsafe, land detector and controllers.
 
-Pure: no sockets, no wall clock. ``FlightStack.step(now, dt, x)`` takes the simulation
-time [s], the control period [s] and the true plant state (``sitl_mock.plant`` layout)
-and returns the four rotor commands (0..1). Commands return MAVLink MAV_RESULT codes;
+Pure: no sockets, no wall clock. ``FlightStack.step(now, dt, x, distance)`` takes the
+simulation time [s], the control period [s], PX4's estimate of the state
+(``sitl_mock.plant`` layout, from ``sitl_mock.estimator``) and the range finder's distance
+to the ground [m], and returns the four rotor commands (0..1). Commands return MAVLink MAV_RESULT codes;
 status texts and state changes are queued in ``events``.
 """
 
@@ -23,9 +24,15 @@ FORCE_MAGIC = 21196
 ON_GROUND, IN_AIR, TAKEOFF_STATE, LANDING_STATE = 1, 2, 3, 4
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 BOOT_CHECKS_TIME = 3.0
-LAND_TRIGGER_TIME = 1.0
-LAND_ROT_MAX = math.radians(20.0)
-LAND_VZ_MAX = 0.25
+LAND_ROT_MAX = math.radians(20.0)   # LNDMC_ROT_MAX
+LAND_VZ_MAX = 0.25                  # LNDMC_Z_VEL_MAX, m/s
+LAND_XY_VEL_MAX = 1.5               # LNDMC_XY_VEL_MAX, m/s
+LAND_CLOSE_TO_GROUND = 1.0          # m of range-finder distance (DIST_FROM_GROUND_THRESHOLD)
+LAND_WIDEN = 2.5                    # thresholds widen by this once maybe landed
+DESCENT_VZ_THRESHOLD = 0.1          # m/s down of the velocity setpoint that counts as a descent
+# Modes the vehicle cannot arm in (or that only make sense armed): after a disarm PX4 returns
+# to the last user mode that is not one of them (UserModeIntention::onDisarm).
+PREVENT_ARMING = ("LAND", "RTL", "TAKEOFF")
 MULTIROTOR_TYPES = (2, 3, 4, 13, 14, 15)
 
 
@@ -92,9 +99,12 @@ class FlightStack:
         self.failsafe = False
         self.landed = True
         self.maybe_landed = True
+        self.ground_contact = True
         self.have_taken_off = False
         self.landed_since = 0.0
-        self.land_condition_since = math.nan
+        self._since = {"ground_contact": -math.inf, "maybe_landed": -math.inf, "landed": -math.inf}
+        self.mode_after_disarm = Mode.HOLD
+        self.distance = math.nan
         self.arm_time = 0.0
         self.home = np.array(home, dtype=float)
         self.offboard = OffboardSetpoint(rates=np.zeros(3), q=np.array([1.0, 0, 0, 0]),
@@ -244,13 +254,14 @@ class FlightStack:
     def _disarm(self, reason: str) -> None:
         self.armed = False
         self.failsafe = False
-        if self.user_mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
-            self.user_mode = Mode.HOLD
+        self.user_mode = self.mode_after_disarm
         self._set_nav(self.user_mode)
         self.note(SEV_INFO, f"Disarmed by {reason}")
 
     def _set_user_mode(self, mode: Mode, now: float) -> None:
         self.user_mode = mode
+        if mode.name not in PREVENT_ARMING:
+            self.mode_after_disarm = mode
         if self.failsafe:
             self.failsafe = False
             self.note(SEV_INFO, "Failsafe deactivated")
@@ -312,10 +323,12 @@ class FlightStack:
 
     # ---------------------------------------------------------------- loop
 
-    def step(self, now: float, dt: float, x: np.ndarray) -> np.ndarray:
-        """Rotor commands (0..1) for the next ``dt`` [s] given the true state ``x`` at ``now``."""
+    def step(self, now: float, dt: float, x: np.ndarray, distance: float = math.nan) -> np.ndarray:
+        """Rotor commands (0..1) for the next ``dt`` [s] from PX4's estimate ``x`` at ``now`` and the
+        range finder's ``distance`` [m] to the ground (NaN: none)."""
         self.now = now
         self._x = x
+        self.distance = distance
         if self._gains_version != self.params.version:
             self.rate_gains = control.rate_gains(self.params)
             self._gains_version = self.params.version
@@ -323,8 +336,9 @@ class FlightStack:
         if not self.armed:
             self.thrust_sp = 0.0
             self.rate_sp[:] = 0.0
-            self.landed = self.maybe_landed = True
-            self.land_condition_since = math.nan
+            self.landed = self.maybe_landed = self.ground_contact = True
+            for key in self._since:
+                self._since[key] = -math.inf          # disarmed counts as landed for ever (PX4)
             return np.zeros(4)
         q = mrp_to_quat(x[7:10])
         omega = x[10:13]
@@ -350,7 +364,8 @@ class FlightStack:
             descend_intent = self._position_mode(now, dt, x, q)
         u = control.rate_control(omega, self.rate_sp, self.thrust_sp, self.rate_gains, self.rate_state,
                                  self.landed or self.maybe_landed, dt)
-        self._land_detector(now, x, self.thrust_sp, descend_intent, self.position_controlled)
+        self._land_detector(now, x, self.thrust_sp, self.position_controlled and descend_intent,
+                            self.position_controlled)
         self._auto_disarm(now)
         if not self.armed:
             return np.zeros(4)
@@ -371,8 +386,7 @@ class FlightStack:
         yaw_sp = self.hold_yaw
         xy_max, dn_max = p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_DN"]
         mode = self.nav_state
-        height = self.home[2] - pos[2]
-        land_speed = p["MPC_LAND_SPEED"] if height < p["MPC_LAND_ALT2"] else p["MPC_Z_V_AUTO_DN"]
+        land_speed = self._land_speed(pos)
         if mode is Mode.OFFBOARD:
             sp = self.offboard
             if sp.kind == "position":
@@ -416,7 +430,19 @@ class FlightStack:
         if self.maybe_landed and self.pos_ctl.velocity_sp[2] > 0.1:
             self.thrust_sp = 0.0
         self.rate_sp = self._attitude_rates(q, self.q_sp, math.nan)
-        return bool(self.pos_ctl.velocity_sp[2] > 0.1)
+        return bool(self.pos_ctl.velocity_sp[2] > DESCENT_VZ_THRESHOLD)
+
+    def _land_speed(self, pos) -> float:
+        """PX4's landing speed [m/s down] (FlightTaskAuto): MPC_LAND_SPEED below MPC_LAND_ALT2, MPC_Z_VEL_MAX_DN
+        above MPC_LAND_ALT1, linear between; MPC_LAND_CRWL within MPC_LAND_ALT3 of the ground by range finder."""
+        p = self.params
+        height = self.distance if math.isfinite(self.distance) else self.home[2] - pos[2]
+        lo, hi = p["MPC_LAND_ALT2"], p["MPC_LAND_ALT1"]
+        share = min(max((height - lo) / (hi - lo), 0.0), 1.0) if hi > lo else float(height >= hi)
+        speed = p["MPC_LAND_SPEED"] + share * (p["MPC_Z_VEL_MAX_DN"] - p["MPC_LAND_SPEED"])
+        if math.isfinite(self.distance) and self.distance <= p["MPC_LAND_ALT3"]:
+            speed = p["MPC_LAND_CRWL"]
+        return speed
 
     def _failsafe(self, now: float) -> None:
         lost = self.armed and self.user_mode is Mode.OFFBOARD and not self.signal_ok(now)
@@ -435,32 +461,42 @@ class FlightStack:
             self._set_nav(self.user_mode)
 
     def _land_detector(self, now, x, thrust, descend_intent, position_controlled) -> None:
-        vz = x[6]
-        rot = math.hypot(x[10], x[11])
-        if position_controlled:
-            condition = descend_intent and abs(vz) < LAND_VZ_MAX and thrust < 0.9 * self.params["MPC_THR_HOVER"]
-            if self.landed and self.nav_state in (Mode.HOLD, Mode.POSCTL, Mode.LAND, Mode.RTL):
-                condition = True
-        else:
-            condition = (thrust <= self.params["MPC_MANTHR_MIN"] + 0.01 and rot < LAND_ROT_MAX
-                         and abs(vz) < LAND_VZ_MAX)
-        if not condition:
-            self.land_condition_since = math.nan
-            self.maybe_landed = False
-            if self.landed:
-                self.landed = False
-                if self.armed:
-                    self.have_taken_off = True
-                    self.note(SEV_INFO, "Takeoff detected")
-            return
-        if math.isnan(self.land_condition_since):
-            self.land_condition_since = now
-        held = now - self.land_condition_since
-        self.maybe_landed = self.landed or held >= LAND_TRIGGER_TIME / 3.0
-        if not self.landed and held >= LAND_TRIGGER_TIME:
-            self.landed = True
+        """PX4's MulticopterLandDetector: ground contact, maybe landed and landed, each held for
+        LNDMC_TRIG_TIME (a third of it times 3, as with a range finder) before it is set."""
+        p = self.params
+        hover, thr_min = p["MPC_THR_HOVER"], p["MPC_THR_MIN"]
+        widen = LAND_WIDEN if self.maybe_landed else 1.0
+        vertical = abs(x[6]) > LAND_VZ_MAX * widen
+        horizontal = math.hypot(x[4], x[5]) > LAND_XY_VEL_MAX
+        close = not math.isfinite(self.distance) or self.distance < LAND_CLOSE_TO_GROUND
+        low_throttle = thrust <= thr_min + (hover - thr_min) * (0.6 if position_controlled else 0.3)
+        contact = low_throttle
+        if position_controlled and not (self.maybe_landed or self.landed):
+            contact = contact and descend_intent
+        contact = contact and close and not horizontal and not vertical
+        minimal = thr_min + (hover - thr_min) * 0.1 if position_controlled else p["MPC_MANTHR_MIN"] + 0.01
+        rotating = math.hypot(x[10], x[11]) > LAND_ROT_MAX * widen
+        hold = p["LNDMC_TRIG_TIME"]
+        self.ground_contact = self._hysteresis("ground_contact", contact, now, hold)
+        self.maybe_landed = self._hysteresis("maybe_landed", thrust <= minimal and not rotating
+                                             and self.ground_contact, now, hold)
+        landed = self._hysteresis("landed", self.maybe_landed, now, hold)
+        if landed and not self.landed:
             self.landed_since = now
             self.note(SEV_INFO, "Landing detected")
+        elif self.landed and not landed and self.armed:
+            self.have_taken_off = True
+            self.note(SEV_INFO, "Takeoff detected")
+        self.landed = landed
+
+    def _hysteresis(self, name: str, condition: bool, now: float, hold: float) -> bool:
+        """True once ``condition`` has held for ``hold`` s; False at once when it fails."""
+        if not condition:
+            self._since[name] = math.nan
+            return False
+        if math.isnan(self._since[name]):
+            self._since[name] = now
+        return now - self._since[name] >= hold - 1e-9
 
     def _auto_disarm(self, now: float) -> None:
         if not self.armed or not self.landed:

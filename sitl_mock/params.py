@@ -1,4 +1,7 @@
-"""The PX4 parameters the mock honours: names, types, PX4 defaults, ranges.
+"""The PX4 parameters the mock honours: names, types, defaults of PX4 SITL's SIH quad, ranges.
+
+The defaults are those real PX4 SITL (sihsim_quadx) reports (tests/data/px4_*.json "params");
+MPC_THR_HOVER starts at the vehicle's hover command (PX4's hover-thrust estimator converges there).
 
 Values are Python floats or ints; MAVLink encoding (INT32 byte-copied into the float
 field) lives in ``sitl_mock.mavlink_io``.
@@ -55,11 +58,17 @@ _SPECS = (
     ("MPC_Z_VEL_P_ACC", REAL32, 4.0, 2.0, 15.0),
     ("MPC_Z_VEL_I_ACC", REAL32, 2.0, 0.2, 3.0),
     ("MPC_Z_VEL_D_ACC", REAL32, 0.0, 0.0, 2.0),
+    ("MPC_LAND_ALT1", REAL32, 10.0, 0.0, 122.0),
+    ("MPC_LAND_ALT3", REAL32, 1.0, 0.0, 122.0),
+    ("MPC_LAND_CRWL", REAL32, 0.3, 0.1, 10.0),
+    ("LNDMC_TRIG_TIME", REAL32, 1.0, 0.1, 10.0),
+    ("IMU_GYRO_CUTOFF", REAL32, 40.0, 0.0, 1000.0),
+    ("IMU_DGYRO_CUTOFF", REAL32, 30.0, 0.0, 1000.0),
     ("MIS_TAKEOFF_ALT", REAL32, 2.5, 0.0, 1000.0),
-    ("RTL_RETURN_ALT", REAL32, 60.0, 0.0, 1000.0),
-    ("MC_ROLL_P", REAL32, 4.0, 0.0, 12.0),
+    ("RTL_RETURN_ALT", REAL32, 30.0, 0.0, 1000.0),
+    ("MC_ROLL_P", REAL32, 6.5, 0.0, 12.0),
     ("MC_YAW_WEIGHT", REAL32, 0.4, 0.0, 1.0),
-    ("MC_PITCH_P", REAL32, 4.0, 0.0, 12.0),
+    ("MC_PITCH_P", REAL32, 6.5, 0.0, 12.0),
     ("MC_YAW_P", REAL32, 2.8, 0.0, 5.0),
     ("MC_ROLLRATE_MAX", REAL32, 220.0, 0.0, 1800.0),
     ("MC_PITCHRATE_MAX", REAL32, 220.0, 0.0, 1800.0),

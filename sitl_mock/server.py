@@ -1,7 +1,9 @@
 """The mock's loop: simulation clock (real time, --speed, --lockstep), links, telemetry, glue.
 
-Simulation time advances in control ticks of ``TICK`` [s]; each tick runs the flight
-stack once and the plant for ``TICK / PHYSICS_DT`` RK4 steps.
+Simulation time advances in ticks of ``TICK`` [s]; each tick runs the plant for
+``TICK / PHYSICS_DT`` RK4 steps and emits the telemetry due. Every ``FLIGHT_STACK_EVERY``
+ticks (PX4 SIH's 250 Hz) the estimator turns the true state into PX4's estimate and the
+flight stack computes new rotor commands from it.
 """
 
 from __future__ import annotations
@@ -15,11 +17,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion import mrp
-from companion.mrp import euler_to_quat, mrp_to_dcm, mrp_to_quat, quat_multiply, quat_to_euler
+from companion.mrp import mrp_to_dcm, mrp_to_quat, quat_to_euler
 from sitl_mock import control
 from sitl_mock import flight_stack as fsm
 from sitl_mock import mavlink_io as mio
 from sitl_mock.disturbance import Disturbance, Gust
+from sitl_mock.estimator import Estimator
 from sitl_mock.flight_stack import FlightStack, Mode, mode_from_px4
 from sitl_mock.params import SIH_PARAMS, Parameters, vehicle_from_values, vehicle_values
 from sitl_mock.plant import Plant
@@ -27,6 +30,8 @@ from sitl_mock.streams import Streams
 from sitl_mock.vehicle import Vehicle
 
 TICK = 0.002
+FLIGHT_STACK_EVERY = 2
+FLIGHT_STACK_DT = TICK * FLIGHT_STACK_EVERY
 LOCKSTEP_SPIN = 0.002
 PHYSICS_DT = 0.001
 EARTH_RADIUS = 6371000.0
@@ -47,6 +52,8 @@ class Options:
     gcs_remote_port: int = 14550
     onboard_port: int | None = None
     onboard_remote_port: int | None = None
+    display_port: int | None = None
+    display_remote_port: int | None = None
     remote_host: str = "127.0.0.1"
     bind_host: str = "0.0.0.0"
     vehicle: Vehicle = field(default_factory=Vehicle)
@@ -77,6 +84,7 @@ class Telemetry:
         self.pos = np.zeros(3)
         self.vel = np.zeros(3)
         self.accel_body = np.zeros(3)
+        self.gyro_raw = np.zeros(3)
         self.mag_body = np.zeros(3)
 
 
@@ -95,12 +103,13 @@ class MockServer:
         self._sih_values = {n: self.params[n] for n in SIH_PARAMS}
         self.fs = FlightStack(self.params, boot_checks_time=opt.boot_checks_time)
         self.x = self.plant.initial_state()
-        self.fs.home = self.x[1:4].copy()
+        self.estimator = Estimator(self.vehicle, FLIGHT_STACK_DT, self.params["IMU_GYRO_CUTOFF"], opt.seed)
+        self.x_est = self.estimator.update(self.x)
+        self.fs.home = self.x_est[1:4].copy()
         self.k = 0
         self.t = 0.0
         self.rotor_cmd = np.zeros(4)
         self.prev_vel = np.zeros(3)
-        self.rng = np.random.default_rng(opt.seed)
         self.sysid, self.compid = i + 1, 1
         fault_rng = np.random.default_rng(opt.seed + 1)
 
@@ -110,11 +119,15 @@ class MockServer:
         gcs_port = opt.gcs_port if opt.gcs_port is not None else 18570 + i
         ob_port = opt.onboard_port if opt.onboard_port is not None else 14580 + i
         ob_remote = opt.onboard_remote_port if opt.onboard_remote_port is not None else 14540 + i
+        display_port = opt.display_port if opt.display_port is not None else 19450 + i
+        display_remote = opt.display_remote_port if opt.display_remote_port is not None else 19410 + i
         self.links = [
             mio.Link("gcs", "normal", gcs_port, (opt.remote_host, opt.gcs_remote_port), self.sysid, self.compid,
                      faults(), opt.bind_host),
             mio.Link("onboard", "onboard", ob_port, (opt.remote_host, ob_remote), self.sysid, self.compid,
                      faults(), opt.bind_host),
+            mio.Link("display", "display", display_port, (opt.remote_host, display_remote), self.sysid, self.compid,
+                     mio.Faults(), opt.bind_host),
         ]
         self.streams = {link.name: Streams(link.mode) for link in self.links}
         self.telemetry = Telemetry()
@@ -124,10 +137,7 @@ class MockServer:
         self.statustext_id = 0
         self._last_report = None
         self.running = True
-        self.noise = self.vehicle.sensors
-        self.has_noise = any(v > 0.0 for v in (self.noise.gyro_noise, self.noise.accel_noise,
-                                                self.noise.position_noise, self.noise.velocity_noise,
-                                                self.noise.attitude_noise))
+        self.ping_seq = 0
 
     # ---------------------------------------------------------------- output
 
@@ -158,27 +168,27 @@ class MockServer:
         self._last_report = state
 
     def _snapshot(self) -> Telemetry:
-        tm, x, n = self.telemetry, self.x, self.noise
-        q = mrp_to_quat(x[7:10])
+        """PX4's estimate (the estimator's latest step) and the IMU with SIH's noise."""
+        tm, x, est = self.telemetry, self.x, self.x_est
         r = mrp_to_dcm(x[7:10])
         accel_ned = (x[4:7] - self.prev_vel) / TICK
         accel_ned[2] -= self.vehicle.body.gravity
-        tm.accel_body = r.T @ accel_ned
+        tm.accel_body = r.T @ accel_ned + self.estimator.accel_noise
+        tm.gyro_raw = self.estimator.raw_gyro.copy()
         tm.mag_body = r.T @ MAG_NED
-        tm.omega = x[10:13].copy()
-        tm.pos = x[1:4].copy()
-        tm.vel = x[4:7].copy()
-        if self.has_noise:
-            w = self.rng.standard_normal(15)
-            tm.omega += n.gyro_noise * w[0:3]
-            tm.accel_body += n.accel_noise * w[3:6]
-            tm.pos += n.position_noise * w[6:9]
-            tm.vel += n.velocity_noise * w[9:12]
-            a = n.attitude_noise * w[12:15]
-            q = quat_multiply(q, euler_to_quat(a[0], a[1], a[2]))
-        tm.q = q
-        tm.euler = quat_to_euler(q)
+        tm.omega = est[10:13].copy()
+        tm.pos = est[1:4].copy()
+        tm.vel = est[4:7].copy()
+        tm.q = mrp_to_quat(est[7:10])
+        tm.euler = quat_to_euler(tm.q)
         return tm
+
+    def _range_distance(self) -> float:
+        """SIH's downward range finder [m]: height over the ground along the body z axis (-1: no reading)."""
+        tilt_cos = mrp_to_dcm(self.x[7:10])[2, 2]
+        height = self.vehicle.ground_height - self.x[3]
+        distance = height / tilt_cos if tilt_cos > 0.1 else -1.0
+        return distance if 0.0 <= distance <= DISTANCE_SENSOR_MAX else math.nan
 
     def _geodetic(self, pos) -> tuple[int, int, float]:
         p = self.params
@@ -200,13 +210,12 @@ class MockServer:
         elif mid == ID["LOCAL_POSITION_NED"]:
             mio.send_local_position_ned(link, t, tm.pos, tm.vel)
         elif mid == ID["ODOMETRY"]:
-            n = self.noise
-            mio.send_odometry(link, t, tm.pos, tm.q, tm.vel, tm.omega, max(n.position_noise ** 2, 1e-6),
-                              max(n.velocity_noise ** 2, 1e-6), max(n.attitude_noise ** 2, 1e-6))
+            e = self.vehicle.estimate
+            mio.send_odometry(link, t, tm.pos, tm.q, tm.vel, tm.omega, max(max(e.position_error) ** 2, 1e-6),
+                              max(max(e.velocity_error) ** 2, 1e-6), max(max(e.attitude_error) ** 2, 1e-6))
         elif mid == ID["HIGHRES_IMU"]:
-            amsl = self._geodetic(tm.pos)[2]
-            pressure = 1013.25 * (1.0 - 2.25577e-5 * amsl) ** 5.25588
-            mio.send_highres_imu(link, t, tm.accel_body, tm.omega, tm.mag_body, pressure, amsl)
+            amsl = self._geodetic(self.x[1:4])[2]
+            mio.send_highres_imu(link, t, tm.accel_body, tm.gyro_raw, tm.mag_body, pressure_hpa(amsl), amsl)
         elif mid == ID["ATTITUDE_TARGET"]:
             mio.send_attitude_target(link, t, fs.q_sp, fs.rate_sp if np.all(np.isfinite(fs.rate_sp))
                                      else np.nan_to_num(fs.rate_sp), fs.thrust_sp)
@@ -241,6 +250,50 @@ class MockServer:
             mio.send_position_target_local_ned(link, t, sp, fs.pos_ctl.velocity_sp, fs.hold_yaw)
         elif mid == ID["AUTOPILOT_VERSION"]:
             mio.send_autopilot_version(link, t, self.uid)
+        else:
+            return self._send_more(link, mid, tm)
+        return True
+
+    def _send_more(self, link: mio.Link, mid: int, tm: Telemetry) -> bool:
+        """The streams PX4 sends besides state: sensors, status, identification; False if no such stream."""
+        t, fs, x = self.t, self.fs, self.x
+        if mid == ID["HIL_STATE_QUATERNION"]:
+            lat, lon, alt = self._geodetic(x[1:4])
+            r = mrp_to_dcm(x[7:10])
+            accel_ned = (x[4:7] - self.prev_vel) / TICK
+            accel_ned[2] -= self.vehicle.body.gravity
+            mio.send_hil_state_quaternion(link, t, mrp_to_quat(x[7:10]), x[10:13], lat, lon, alt, x[4:7],
+                                          r.T @ accel_ned)
+        elif mid == ID["ESTIMATOR_STATUS"]:
+            e = self.vehicle.estimate
+            mio.send_estimator_status(link, t, float(np.hypot(*e.position_error[:2])) or 0.01,
+                                      e.position_error[2] or 0.01)
+        elif mid == ID["DISTANCE_SENSOR"]:
+            mio.send_distance_sensor(link, t, self._range_distance(), DISTANCE_SENSOR_MAX)
+        elif mid == ID["SCALED_PRESSURE"]:
+            mio.send_scaled_pressure(link, t, pressure_hpa(self._geodetic(x[1:4])[2]))
+        elif mid == ID["PING"]:
+            self.ping_seq += 1
+            mio.send_ping(link, t, self.ping_seq)
+        elif mid == ID["MISSION_CURRENT"]:
+            mio.send_mission_current(link, t)
+        elif mid == ID["VIBRATION"]:
+            mio.send_vibration(link, t, np.array(self.vehicle.sensors.accel_noise) * 0.1)
+        elif mid == ID["OPEN_DRONE_ID_LOCATION"]:
+            lat, lon, alt = self._geodetic(tm.pos)
+            mio.send_open_drone_id_location(link, t, lat, lon, alt, fs.home[2] - tm.pos[2], tm.vel,
+                                            math.degrees(tm.euler[2]))
+        elif mid == ID["OPEN_DRONE_ID_SYSTEM"]:
+            lat, lon, alt = self._geodetic(fs.home)
+            mio.send_open_drone_id_system(link, t, lat, lon, alt, (self.epoch_us + mio.boot_us(t)) * 1e-6)
+        elif mid == ID["LINK_NODE_STATUS"]:
+            mio.send_link_node_status(link, t)
+        elif mid == ID["TIME_ESTIMATE_TO_TARGET"]:
+            mio.send_time_estimate_to_target(link, t)
+        elif mid == ID["CURRENT_EVENT_SEQUENCE"]:
+            mio.send_current_event_sequence(link, t, self.statustext_id)
+        elif mid == ID["CURRENT_MODE"]:
+            mio.send_current_mode(link, t, fs.custom_mode, fs.user_mode.custom_mode)
         else:
             return False
         return True
@@ -380,6 +433,9 @@ class MockServer:
             self._sih_values = sih
             self.vehicle = vehicle_from_values(self.vehicle, sih)
             self.plant.set_vehicle(self.vehicle)
+            self.estimator.configure(self.vehicle, p["IMU_GYRO_CUTOFF"])
+        elif p["IMU_GYRO_CUTOFF"] != self.estimator.gyro_cutoff_hz:
+            self.estimator.configure(self.vehicle, p["IMU_GYRO_CUTOFF"])
         sysid, compid = int(p["MAV_SYS_ID"]), int(p["MAV_COMP_ID"])
         if (sysid, compid) != (self.sysid, self.compid):
             self.sysid, self.compid = sysid, compid
@@ -407,7 +463,9 @@ class MockServer:
             self.vehicle = self.vehicle.with_mass(mass)
             self.plant.set_vehicle(self.vehicle)
             self.log(f"MASS {mass:g} kg")
-        self.rotor_cmd = self.fs.step(self.t, TICK, self.x)
+        if self.k % FLIGHT_STACK_EVERY == 0:
+            self.x_est = self.estimator.update(self.x)
+            self.rotor_cmd = self.fs.step(self.t, FLIGHT_STACK_DT, self.x_est, self._range_distance())
         self.prev_vel = self.x[4:7].copy()
         self.x = self.plant.advance(self.x, self.rotor_cmd, PHYSICS_DT, int(round(TICK / PHYSICS_DT)))
         self.k += 1
@@ -472,6 +530,14 @@ class MockServer:
             link.close()
 
 
+def pressure_hpa(amsl_m: float) -> float:
+    """Standard-atmosphere pressure [hPa] at ``amsl_m`` metres above sea level."""
+    return 1013.25 * (1.0 - 2.25577e-5 * amsl_m) ** 5.25588
+
+
+DISTANCE_SENSOR_MAX = 100.0     # m (SIH_DISTSNSR_MAX)
+
+
 def warm_up(vehicle: Vehicle) -> None:
     """Run every compiled kernel of the flight stack and the plant once on a throwaway vehicle.
 
@@ -481,14 +547,16 @@ def warm_up(vehicle: Vehicle) -> None:
     mrp.warm_up()
     plant = Plant(vehicle, Disturbance("paper"))
     fs = FlightStack(Parameters(vehicle_values(vehicle)), boot_checks_time=0.0)
+    estimator = Estimator(vehicle, FLIGHT_STACK_DT, 40.0)
     x = plant.initial_state()
     t = 0.0
 
     def run(ticks: int) -> None:
         nonlocal x, t
         for _ in range(ticks):
-            x = plant.advance(x, fs.step(t, TICK, x), PHYSICS_DT, int(round(TICK / PHYSICS_DT)))
-            t += TICK
+            u = fs.step(t, FLIGHT_STACK_DT, estimator.update(x))
+            x = plant.advance(x, u, PHYSICS_DT, int(round(FLIGHT_STACK_DT / PHYSICS_DT)))
+            t += FLIGHT_STACK_DT
 
     fs.command_mode(t, Mode.POSCTL)
     fs.command_arm(t, 1.0, 0.0)

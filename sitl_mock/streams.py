@@ -9,22 +9,30 @@ import math
 
 from sitl_mock.mavlink_io import MSG_IDS
 
-# PX4 mavlink_main.cpp onboard / normal mode defaults [Hz]; the normal-mode entries at 50 Hz
-# are the SITL GCS-link overrides of px4-rc.mavlink.
+# Onboard link: the rates real PX4 SITL (SIH) sends there, measured disarmed
+# (tests/data/px4_streams.json); PX4 sends undecodable ids 8, 380, 411 and 436 too (mavlink_io.RAW_MESSAGES).
 ONBOARD_RATES = {
     "TIMESYNC": 10.0, "HIGHRES_IMU": 50.0, "LOCAL_POSITION_NED": 30.0, "ATTITUDE": 100.0, "ODOMETRY": 30.0,
     "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 10.0, "GLOBAL_POSITION_INT": 50.0, "EXTENDED_SYS_STATE": 5.0,
     "SYS_STATUS": 5.0, "SYSTEM_TIME": 1.0, "ALTITUDE": 10.0, "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.5,
-    "POSITION_TARGET_LOCAL_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0, "VFR_HUD": 10.0,
+    "POSITION_TARGET_LOCAL_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0, "VFR_HUD": 10.0, "GPS_RAW_INT": 8.0,
+    "ESTIMATOR_STATUS": 1.0, "DISTANCE_SENSOR": 10.0, "SCALED_PRESSURE": 1.0, "PING": 1.0, "MISSION_CURRENT": 1.0,
+    "OPEN_DRONE_ID_LOCATION": 1.0, "OPEN_DRONE_ID_SYSTEM": 1.0, "VIBRATION": 0.5, "LINK_NODE_STATUS": 1.0,
+    "TIME_ESTIMATE_TO_TARGET": 0.5, "CURRENT_EVENT_SEQUENCE": 1.0 / 3.0, "CURRENT_MODE": 0.5,
 }
+# GCS link: PX4 mavlink_main.cpp normal-mode defaults; the entries at 50 Hz are the SITL
+# overrides of px4-rc.mavlink.
 NORMAL_RATES = {
     "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 50.0, "LOCAL_POSITION_NED": 50.0,
     "GLOBAL_POSITION_INT": 50.0, "POSITION_TARGET_LOCAL_NED": 50.0, "SERVO_OUTPUT_RAW": 50.0,
     "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "GPS_RAW_INT": 5.0, "VFR_HUD": 4.0, "HOME_POSITION": 0.5,
     "BATTERY_STATUS": 0.5, "ALTITUDE": 1.0, "SYSTEM_TIME": 1.0,
 }
+# SIH's display link (px4-rc.mavlink): the ground truth at 25 Hz.
+DISPLAY_RATES = {"HIL_STATE_QUATERNION": 25.0}
+MODE_RATES = {"onboard": ONBOARD_RATES, "normal": NORMAL_RATES, "display": DISPLAY_RATES}
 STREAMABLE = frozenset(MSG_IDS[name] for name in (
-    *ONBOARD_RATES, "GPS_RAW_INT", "HEARTBEAT"))
+    *ONBOARD_RATES, *DISPLAY_RATES, "HEARTBEAT"))
 HEARTBEAT_ID = MSG_IDS["HEARTBEAT"]
 MAX_RATE_HZ = 1000.0
 
@@ -33,7 +41,7 @@ class Streams:
     """Intervals and next due times of one link's streams (message id -> seconds)."""
 
     def __init__(self, mode: str, now: float = 0.0):
-        self.defaults = {MSG_IDS[n]: 1.0 / hz for n, hz in (ONBOARD_RATES if mode == "onboard" else NORMAL_RATES).items()}
+        self.defaults = {MSG_IDS[n]: 1.0 / hz for n, hz in MODE_RATES[mode].items()}
         self.defaults[HEARTBEAT_ID] = 1.0
         self.intervals: dict[int, float] = dict(self.defaults)
         self.next_due: dict[int, float] = {mid: now for mid in self.intervals}

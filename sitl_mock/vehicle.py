@@ -33,7 +33,7 @@ class Rotors:
 
 @dataclass(frozen=True)
 class Aero:
-    """SIH-like damping; zero in the paper preset."""
+    """SIH's damping (sih.cpp): force -KDV v [N], moment -KDW omega [N m]; zero in the paper preset."""
 
     linear_drag: float = param(0.0, 0.0, 100.0, doc="N/(m/s) (SIH_KDV)")
     angular_damping: float = param(0.0, 0.0, 10.0, doc="N m/(rad/s) (SIH_KDW)")
@@ -41,13 +41,37 @@ class Aero:
 
 @dataclass(frozen=True)
 class Sensors:
-    """Telemetry noise (standard deviations); zero in the paper preset."""
+    """SIH's simulated IMU (sih.cpp reconstruct_sensors_signals): white noise on every sample of
+    ``sample_rate``, per body axis, and ``*_idle`` on every axis while the rotors give no thrust."""
 
-    gyro_noise: float = param(0.0, 0.0, 1.0, doc="rad/s")
-    accel_noise: float = param(0.0, 0.0, 10.0, doc="m/s^2")
-    position_noise: float = param(0.0, 0.0, 1.0, doc="m")
-    velocity_noise: float = param(0.0, 0.0, 1.0, doc="m/s")
-    attitude_noise: float = param(0.0, 0.0, 0.2, doc="rad")
+    gyro_noise: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 5.0, length=3, doc="rad/s (SIH: 0.14, 0.07, 0.03)")
+    accel_noise: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 20.0, length=3, doc="m/s^2 (SIH: 0.5, 1.7, 1.4)")
+    gyro_noise_idle: float = param(0.0, 0.0, 5.0, doc="rad/s (SIH: 0.01)")
+    accel_noise_idle: float = param(0.0, 0.0, 20.0, doc="m/s^2 (SIH: 0.1)")
+    sample_rate: float = param(250.0, 10.0, 10000.0, doc="Hz the noise is given at (SIH in lockstep: 250)")
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """PX4's estimate (EKF2 on SIH's GPS, baro and magnetometer) as truth plus smooth random errors.
+
+    Each NED axis of the position and velocity error, and each body axis of the attitude
+    error, is an independent second-order Gauss-Markov process (white noise through two
+    equal first-order lags) with the given standard deviation and 1/e correlation time.
+    Zero standard deviations give the paper's perfect estimate.
+    """
+
+    position_error: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 20.0, length=3, doc="m, NED")
+    position_time: tuple[float, ...] = param((5.0, 5.0, 5.0), 0.05, 1000.0, length=3, doc="s, 1/e time")
+    velocity_error: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 10.0, length=3, doc="m/s, NED")
+    velocity_time: tuple[float, ...] = param((2.0, 2.0, 2.0), 0.05, 1000.0, length=3, doc="s, 1/e time")
+    attitude_error: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 0.5, length=3, doc="rad, body roll/pitch/yaw")
+    attitude_time: tuple[float, ...] = param((2.0, 2.0, 2.0), 0.05, 1000.0, length=3, doc="s, 1/e time")
+    idle_scale: float = param(1.0, 0.0, 1.0, doc="error scale while the rotors give no thrust (on the ground)")
+
+    @property
+    def perfect(self) -> bool:
+        return not any(self.position_error + self.velocity_error + self.attitude_error)
 
 
 @dataclass(frozen=True)
@@ -59,6 +83,7 @@ class Vehicle:
     rotors: Rotors = field(default_factory=Rotors)
     aero: Aero = field(default_factory=Aero)
     sensors: Sensors = field(default_factory=Sensors)
+    estimate: Estimate = field(default_factory=Estimate)
     ground_height: float = param(0.0, -1000.0, 1000.0, doc="NED z of the ground [m]")
 
     @property
@@ -90,6 +115,11 @@ class Vehicle:
                               f"cannot lift {self.body.mass:g} kg")
 
 
+PRESET_ALIASES = {"sih": "default"}     # the default vehicle is PX4's SIH quad; "sih" kept for old command lines
+
+
 def load_vehicle(name_or_path: str | Path = "default") -> Vehicle:
-    """Load a vehicle by preset name (``config/vehicles/NAME.toml``) or path."""
-    return config.load(Vehicle, config.resolve(name_or_path, "vehicles"))
+    """Load a vehicle by preset name (``config/vehicles/NAME.toml``: default = PX4's SIH quad as
+    measured, paper = the paper's ideal vehicle) or path."""
+    name = PRESET_ALIASES.get(str(name_or_path), name_or_path)
+    return config.load(Vehicle, config.resolve(name, "vehicles"))

@@ -104,6 +104,7 @@ class MockHandle:
     mock_gcs_port: int
     sysid: int
     log_path: Path
+    display_port: int = 0
     clients: list = field(default_factory=list)
 
     def connect(self, link: str = "onboard", source_system: int = 1, source_component: int = 191) -> Client:
@@ -133,15 +134,16 @@ class MockHandle:
 
 def start_mock(*args: str, instance: int = 0) -> MockHandle:
     """Start ``python -m sitl_mock`` on free ports with extra CLI ``args``."""
-    gcs_remote, ob_remote, gcs_local, ob_local = free_udp_ports(4)
+    gcs_remote, ob_remote, gcs_local, ob_local, display_remote, display_local = free_udp_ports(6)
     fd, log = tempfile.mkstemp(prefix="sitl_mock_", suffix=".log")
     cmd = [sys.executable, "-m", "sitl_mock", "--instance", str(instance), "--gcs-port", str(gcs_local),
            "--gcs-remote-port", str(gcs_remote), "--onboard-port", str(ob_local),
-           "--onboard-remote-port", str(ob_remote), *args]
+           "--onboard-remote-port", str(ob_remote), "--display-port", str(display_local),
+           "--display-remote-port", str(display_remote), *args]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=fd, stderr=subprocess.STDOUT, env=env)
     os.close(fd)
-    return MockHandle(proc, ob_remote, gcs_remote, ob_local, gcs_local, instance + 1, Path(log))
+    return MockHandle(proc, ob_remote, gcs_remote, ob_local, gcs_local, instance + 1, Path(log), display_remote)
 
 
 @pytest.fixture

@@ -16,7 +16,7 @@ from sitl_mock.inprocess import fly
 from sitl_mock.plant import Plant
 from sitl_mock.vehicle import load_vehicle
 
-VEHICLE = load_vehicle("default")
+VEHICLE = load_vehicle("paper")          # bounds derived for the ideal vehicle (torque straight to rotors)
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
 
 

@@ -1,8 +1,10 @@
 """End to end: sitl_mock and the companion as subprocesses over UDP loopback, in lockstep.
 
-Bounds: 5 cm RMS position error (the issue's goal) after the climb / after 5 s; faults must end
-with the exit code the issue names and the vehicle in the mode the companion (or the operator)
-chose. Times are simulation times from the logs, never wall-clock thresholds.
+Bounds: 5 cm RMS position error (the issue's goal) after the climb / after 5 s, derived for the
+paper's ideal vehicle: the tracking tests fly ``--vehicle paper`` (PAPER). Faults must end with the
+exit code the issue names and the vehicle in the mode the companion (or the operator) chose; those
+fly the default vehicle, PX4's SIH quad as measured. Times are simulation times from the logs,
+never wall-clock thresholds.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 RMS_BOUND = 0.05
+PAPER = ["--vehicle", "paper"]
 PARAMETER_ERROR = "mass_initial = 0.8\ninertia_initial = [0.02, 0.02, 0.024]\n"
 
 
@@ -72,7 +75,7 @@ def _summary_rms(stdout: str) -> dict:
 
 
 def test_paper_mission_with_parameter_error(tmp_path):
-    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "paper"],
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "paper", *PAPER],
                  ["--config", _config(tmp_path, PARAMETER_ERROR)], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     c = flight.load_control(tmp_path / "csv")
@@ -103,7 +106,8 @@ def test_paper_mission_with_parameter_error(tmp_path):
 
 @pytest.mark.parametrize("mission", ["circle", "figure8"])
 def test_trajectories_track_within_5cm(tmp_path, mission):
-    flight = fly(mission, ["--lockstep"], ["--config", _config(tmp_path, PARAMETER_ERROR)], log_dir=tmp_path / "logs")
+    flight = fly(mission, ["--lockstep", *PAPER], ["--config", _config(tmp_path, PARAMETER_ERROR)],
+                 log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     flight.load_control(tmp_path / "csv")
     rms, mx = flight.error_after(5.0)
@@ -117,7 +121,7 @@ def test_thrust_scale_25_percent_off(tmp_path):
     live.bind(("127.0.0.1", 0))
     live.setblocking(False)
     config = _config(tmp_path, replace=("thrust_max = 20.0 ", "thrust_max = 25.0 "))
-    flight = fly("paper_takeoff_hover_land", ["--lockstep"],
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", *PAPER],
                  ["--config", config, "--live-udp", f"127.0.0.1:{live.getsockname()[1]}"], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     datagrams = []
@@ -141,10 +145,10 @@ def test_thrust_scale_25_percent_off(tmp_path):
 
 
 def test_packet_loss_and_latency(tmp_path):
-    nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3"], [], log_dir=tmp_path / "n")
+    nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3", *PAPER], [], log_dir=tmp_path / "n")
     nominal.load_control(tmp_path / "ncsv")
     lossy = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.005", "--seed", "3", "--loss", "0.1",
-                                                  "--latency", "0.01"],
+                                                  "--latency", "0.01", *PAPER],
                 ["--latency-compensation", "0.02"], log_dir=tmp_path / "l", connect="udpout")
     assert lossy.returncode == 0, lossy.stdout + lossy.stderr
     lossy.load_control(tmp_path / "lcsv")
@@ -156,7 +160,7 @@ def test_packet_loss_and_latency(tmp_path):
 @pytest.mark.parametrize("rate, latency", [(50, 0.02), (100, 0.01)])
 def test_circle_survives_link_latency(tmp_path, rate, latency):
     """The state predictor carries each sample over the round trip (2 x one-way latency)."""
-    flight = fly("circle", ["--lockstep", "--lockstep-period", str(1.0 / rate), "--latency", str(latency)],
+    flight = fly("circle", ["--lockstep", "--lockstep-period", str(1.0 / rate), "--latency", str(latency), *PAPER],
                  ["--rate", str(rate), "--latency-compensation", str(2 * latency)],
                  log_dir=tmp_path / "logs", connect="udpout")
     assert flight.returncode == 0, flight.stdout + flight.stderr
@@ -175,7 +179,8 @@ def _during_mission(action):
 
 def test_baseline_controller_flies_over_mavlink(tmp_path):
     """--controller cascade: the PX4-style baseline through the same program, exact model."""
-    flight = fly("paper_takeoff_hover_land", ["--lockstep"], ["--controller", "cascade"], log_dir=tmp_path / "logs")
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", *PAPER], ["--controller", "cascade"],
+                 log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     flight.load_control(tmp_path / "csv")
     rms, _ = flight.error_after(6.0)
@@ -250,7 +255,7 @@ def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path):
                 data = bytes(bad)
             sock.sendto(data, ("127.0.0.1", ports["onboard"]))
         sock.close()
-    flight = fly("paper_takeoff_hover_land", ["--lockstep"], [], log_dir=tmp_path / "logs",
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", *PAPER], [], log_dir=tmp_path / "logs",
                  during=_during_mission(blast))
     assert flight.returncode == 0, flight.stdout + flight.stderr
     assert "Traceback" not in flight.stderr

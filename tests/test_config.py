@@ -9,8 +9,11 @@ from sitl_mock.vehicle import load_vehicle
 
 def test_shipped_files_load():
     assert isinstance(load_msmc_config(), MsmcConfig)
-    assert load_vehicle("default").mass == 1.0
-    assert load_vehicle("sih").rotors.time_constant == pytest.approx(0.05)
+    default, paper = load_vehicle("default"), load_vehicle("paper")
+    assert default.mass == paper.mass == 1.0
+    assert default.rotors.time_constant == pytest.approx(0.05) and paper.rotors.time_constant == 0.0
+    assert default.aero.linear_drag == pytest.approx(1.0) and not paper.estimate.position_error[0]
+    assert load_vehicle("sih") == default              # the old name of the SIH preset
 
 
 @pytest.mark.parametrize("body, fragment", [

@@ -22,7 +22,7 @@ from sitl_mock.inprocess import fly
 from sitl_mock.plant import OMEGA, POS, SIGMA, VEL, Plant
 from sitl_mock.vehicle import load_vehicle
 
-VEHICLE = load_vehicle("default")
+VEHICLE = load_vehicle("paper")          # the Lyapunov checks need eq. (1) exactly: no drag, no lag
 # Same body, rotors strong enough that no derivative probe saturates an actuator.
 STRONG = dataclasses.replace(VEHICLE, rotors=dataclasses.replace(
     VEHICLE.rotors, thrust_max=50.0, torque_max=20.0, arm_roll=1.0, arm_pitch=1.0))

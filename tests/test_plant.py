@@ -1,4 +1,7 @@
-"""The plant of eq. (1): conservation laws, hover, ground contact, rotor allocation, shadow switching."""
+"""The plant of eq. (1): conservation laws, hover, ground contact, rotor allocation, shadow switching.
+
+The rigid-body checks fly the paper's ideal vehicle (no drag, no motor lag): their expected values are
+eq. (1)'s closed-form solutions. SIH's effects are checked on the default vehicle at the end."""
 
 import numpy as np
 import pytest
@@ -8,7 +11,7 @@ from sitl_mock.disturbance import Disturbance, Gust
 from sitl_mock.plant import OMEGA, POS, SIGMA, VEL, Plant, rotor_wrench
 from sitl_mock.vehicle import load_vehicle
 
-VEHICLE = load_vehicle("default")
+VEHICLE = load_vehicle("paper")
 
 
 def test_torque_free_rotation_keeps_energy_and_momentum():
@@ -105,7 +108,7 @@ def test_paper_disturbance_is_eq_37_38():
 
 
 def test_sih_effects_drag_limits_speed():
-    plant = Plant(load_vehicle("sih"))
+    plant = Plant(load_vehicle("default"))
     x = plant.initial_state((0.0, 0.0, -500.0))
     x = plant.advance(x, np.zeros(4), 1e-3, 20000)       # 20 s of free fall with drag 1 N/(m/s)
     assert x[6] == pytest.approx(9.81 * 1.0 / 1.0, rel=1e-3)  # terminal speed m g / k

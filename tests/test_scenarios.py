@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
 from simulate import make_controller, metrics_window  # noqa: E402
 
-VEHICLE = load_vehicle("default")
+VEHICLE = load_vehicle("paper")          # the paper's ideal vehicle: these reproduce the paper
 
 
 def paper_flight(name):

@@ -101,30 +101,35 @@ def test_auto_disarm_before_takeoff(mock_factory):
 
 
 def test_land_mode_lands_and_disarms(mock_factory):
-    _, client, pilot = _pilot(mock_factory, "--disturbance", "none")
+    """PX4's Land law (FlightTaskAuto): MPC_LAND_SPEED below MPC_LAND_ALT2, MPC_LAND_CRWL within MPC_LAND_ALT3
+    of the ground by range finder; after the auto-disarm the mode is the last one that allows arming (OFFBOARD
+    here, as real PX4: tests/data/px4_land.json). The paper vehicle's perfect estimate shows the law unblurred."""
+    _, client, pilot = _pilot(mock_factory, "--disturbance", "none", "--vehicle", "paper")
     _arm_offboard(client, pilot, 0.0)
     pilot.fly(1.5, lambda: client.rates(thrust=0.62))
-    z_start = pilot.frame_msg.z
-    assert z_start < -1.5
+    assert pilot.frame_msg.z < -2.5
     assert client.set_mode(LAND).result == ACCEPTED
-    states, low = set(), []
+    states, land_speed, crawl = set(), [], []
     send = lambda: client.rates(thrust=0.0)
     t_land = pilot.sim_time()
-    while pilot.sim_time() < t_land + 20.0:
+    while pilot.sim_time() < t_land + 30.0:
         pilot.step(send)
         states.add(client.latest.get("EXTENDED_SYS_STATE").landed_state)
-        if -2.0 < pilot.frame_msg.z < -0.5:
-            low.append(pilot.frame_msg.vz)
-        hb = client.latest["HEARTBEAT"]
-        if not hb.base_mode & 128:
+        height = -pilot.frame_msg.z
+        if 1.5 < height < 2.5:
+            land_speed.append(pilot.frame_msg.vz)
+        if 0.2 < height < 0.7:
+            crawl.append(pilot.frame_msg.vz)
+        if not client.latest["HEARTBEAT"].base_mode & 128:
             break
     assert 4 in states and 1 in states
-    assert not client.latest["HEARTBEAT"].base_mode & 128
-    assert client.latest["HEARTBEAT"].custom_mode == HOLD
+    hb = client.latest["HEARTBEAT"]
+    assert not hb.base_mode & 128
+    assert (hb.base_mode, hb.custom_mode, hb.system_status) == (1, OFFBOARD, 3)
     assert pilot.frame_msg.z == pytest.approx(0.0, abs=0.02)
-    # MPC_LAND_SPEED 0.7 m/s below MPC_LAND_ALT2
-    assert len(low) > 50
-    assert sum(low) / len(low) == pytest.approx(0.7, abs=0.1)
+    assert len(land_speed) > 50 and len(crawl) > 50
+    assert sum(land_speed) / len(land_speed) == pytest.approx(0.7, abs=0.1)
+    assert sum(crawl) / len(crawl) == pytest.approx(0.3, abs=0.05)
 
 
 def test_message_intervals_on_simulation_clock(mock_factory):

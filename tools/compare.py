@@ -3,7 +3,8 @@
 
     python tools/compare.py [--quick] [--sweep] [--workers N] [--dask ADDRESS] --out DIR
 
-Every case flies the default vehicle with the paper's disturbance and, unless a sweep
+Every case flies the paper's ideal vehicle (``config/vehicles/paper.toml``; the MAVLink path gives
+it to the mock as ``--vehicle paper``) with the paper's disturbance and, unless a sweep
 says otherwise, a model of 0.8 x the true mass and inertia for every controller.
 Paths: ``inprocess`` (controller torque straight to the rotors at 250 Hz),
 ``link_model`` (in-process model of the MAVLink path: state samples at the link rate
@@ -47,6 +48,7 @@ from sitl_mock.plant import Plant  # noqa: E402
 from sitl_mock.vehicle import load_vehicle  # noqa: E402
 
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
+VEHICLE = "paper"
 # Controller label -> (controller name, config table).
 VARIANTS = {name: (name, None) for name in CONTROLLERS}
 VARIANTS["cascade_px4_defaults"] = ("cascade", "cascade_px4_defaults")
@@ -153,7 +155,7 @@ class LinkModel:
 
 def build_case(case: Case):
     """(mission, controller, plant, controller rate [Hz]) of an in-process or link-model case."""
-    vehicle = load_vehicle("default")
+    vehicle = load_vehicle(VEHICLE)
     mission = load_mission(case.mission)
     name, table = VARIANTS[case.controller]
     controller = make_controller(name, mass=vehicle.mass * (1.0 + case.mass_error),
@@ -238,7 +240,7 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     from companion.mrp import mrp_relative
     from fly_mock import fly
 
-    vehicle = load_vehicle("default")
+    vehicle = load_vehicle(VEHICLE)
     mass = vehicle.mass * (1.0 + case.mass_error)
     inertia = [float(v) for v in vehicle.inertia * (1.0 + case.inertia_error)]
     with tempfile.TemporaryDirectory(prefix="compare_mavlink_") as tmp:
@@ -246,7 +248,8 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
         cfg = tmp / "companion.toml"
         cfg.write_text((ROOT / "config" / "companion.toml").read_text()
                        + f"\n[msmc]\nmass_initial = {mass!r}\ninertia_initial = {inertia!r}\n")
-        mock_args = ["--lockstep", "--lockstep-period", repr(1.0 / MAVLINK_RATE_HZ), "--latency", repr(case.latency_s),
+        mock_args = ["--vehicle", VEHICLE, "--lockstep", "--lockstep-period", repr(1.0 / MAVLINK_RATE_HZ),
+                     "--latency", repr(case.latency_s),
                      "--disturbance", case.disturbance, "--seed", str(case.seed)]
         companion_args = ["--controller", VARIANTS[case.controller][0], "--rate", repr(MAVLINK_RATE_HZ),
                           "--config", str(cfg), "--latency-compensation", repr(2 * case.latency_s), "--quiet"]
@@ -361,7 +364,8 @@ def _fmt(value, scale=1.0, digits=2):
 
 def results_markdown(rows: list[dict], sweep_rows: list[dict], title: str) -> str:
     lines = [f"# {title}", "",
-             "Default vehicle (1 kg, SIH quad), paper disturbance (eq. 37-38), every controller's model mass and "
+             "The paper's ideal vehicle (1 kg, SIH quad's body and rotors, no drag, lag or noise), paper "
+             "disturbance (eq. 37-38), every controller's model mass and "
              "inertia 0.8 x truth. Errors from the settle time (paper_stabilize) or from 5 s (others). "
              "Settle: last entry into the 5 cm band. Torque rate: RMS of d(tau)/dt, N m/s (chattering). "
              "Failure: max error > 0.5 m, a flip (tilt > 90 deg) or divergence (error > 10 m).", "",

@@ -86,12 +86,13 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     mock's port first; needed with ``--latency`` in lockstep, whose first heartbeat waits for
     the clock to start).
     """
-    gcs_remote, ob_remote, gcs_local, ob_local = free_udp_ports(4)
+    gcs_remote, ob_remote, gcs_local, ob_local, display_remote, display_local = free_udp_ports(6)
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="companion_logs_"))
     mock_log = tempfile.NamedTemporaryFile(prefix="mock_", suffix=".log", delete=False)
     mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", str(gcs_local),
                              "--gcs-remote-port", str(gcs_remote), "--onboard-port", str(ob_local),
-                             "--onboard-remote-port", str(ob_remote), *mock_args],
+                             "--onboard-remote-port", str(ob_remote), "--display-port", str(display_local),
+                             "--display-remote-port", str(display_remote), *mock_args],
                             cwd=REPO, stdout=mock_log, stderr=subprocess.STDOUT)
     t0 = time.monotonic()
     try:

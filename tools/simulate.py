@@ -150,7 +150,8 @@ def summary_text(name: str, m: dict) -> str:
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--mission", default="paper_takeoff_hover_land", help="mission file or name")
-    p.add_argument("--vehicle", default="default", help="vehicle file or preset name")
+    p.add_argument("--vehicle", default="paper",
+                   help="vehicle file or preset name (default: paper, the paper's ideal vehicle)")
     p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"))
     p.add_argument("--config", default=None, help="controller gains (default config/controller.toml)")
     p.add_argument("--controller-rate", type=float, default=250.0, help="Hz (default 250)")
