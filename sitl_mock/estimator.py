@@ -4,7 +4,7 @@
 flight-stack step and returns the state PX4's controllers and telemetry see, in the same layout:
 
 - position and velocity [m, m/s, NED] plus the estimate's errors, attitude turned by its error
-  (``Vehicle.estimate``: second-order Gauss-Markov processes);
+  (``Vehicle.estimate``: fast errors and slow biases, second-order Gauss-Markov processes);
 - body rates [rad/s, FRD] = PX4's ``vehicle_angular_velocity``: the true rate plus SIH's gyro
   noise (``Vehicle.sensors``, rescaled from SIH's sample rate to ``dt``) through PX4's
   IMU_GYRO_CUTOFF two-pole low-pass.
@@ -26,14 +26,15 @@ from sitl_mock.vehicle import Vehicle
 # 1/e time of the autocorrelation (1 + t/tau) exp(-t/tau) of two equal first-order lags, in tau.
 SECOND_ORDER_E_FOLD = 2.1462
 NOISE_BLOCK = 4096
-NOISE_PER_STEP = 15         # 3 gyro, 3 accel, 9 Gauss-Markov processes
+PROCESSES = 18              # 9 error channels (position, velocity, attitude x 3), fast and bias
+NOISE_PER_STEP = 6 + PROCESSES   # 3 gyro, 3 accel, one per process
 # Packed parameters.
 (E_GYRO, E_GYRO_IDLE, E_ACCEL, E_ACCEL_IDLE, E_LPF, E_GM_A, E_GM_GAIN, E_IDLE_SCALE, E_DT) = (
-    0, 3, 4, 7, 8, 13, 22, 31, 32)
-PARAM_SIZE = 33
+    0, 3, 4, 7, 8, 13, 13 + PROCESSES, 13 + 2 * PROCESSES, 14 + 2 * PROCESSES)
+PARAM_SIZE = 15 + 2 * PROCESSES
 # Filter and process state.
-S_LPF, S_GM1, S_GM2, S_RAW, S_ACC = 0, 6, 15, 24, 27
-STATE_SIZE = 30
+S_LPF, S_GM1, S_GM2, S_RAW, S_ACC = 0, 6, 6 + PROCESSES, 6 + 2 * PROCESSES, 9 + 2 * PROCESSES
+STATE_SIZE = 12 + 2 * PROCESSES
 
 
 def lowpass2p_coefficients(sample_hz: float, cutoff_hz: float) -> np.ndarray:
@@ -57,11 +58,12 @@ def pack_estimator(vehicle: Vehicle, dt: float, gyro_cutoff_hz: float) -> np.nda
     p[E_ACCEL:E_ACCEL + 3] = np.array(s.accel_noise) * scale
     p[E_ACCEL_IDLE] = s.accel_noise_idle * scale
     p[E_LPF:E_LPF + 5] = lowpass2p_coefficients(1.0 / dt, gyro_cutoff_hz)
-    sigmas = np.array(e.position_error + e.velocity_error + e.attitude_error)
-    taus = np.array(e.position_time + e.velocity_time + e.attitude_time) / SECOND_ORDER_E_FOLD
-    a = np.exp(-dt / taus)
-    p[E_GM_A:E_GM_A + 9] = a
-    p[E_GM_GAIN:E_GM_GAIN + 9] = math.sqrt(2.0) * sigmas * np.sqrt(1.0 - a * a)
+    sigmas = np.array(e.position_error + e.velocity_error + e.attitude_error
+                      + e.position_bias + e.velocity_bias + e.attitude_bias)
+    times = np.array(e.position_time + e.velocity_time + e.attitude_time + (e.bias_time,) * 9)
+    a = np.exp(-dt * SECOND_ORDER_E_FOLD / times)
+    p[E_GM_A:E_GM_A + PROCESSES] = a
+    p[E_GM_GAIN:E_GM_GAIN + PROCESSES] = math.sqrt(2.0) * sigmas * np.sqrt(1.0 - a * a)
     p[E_IDLE_SCALE] = e.idle_scale
     p[E_DT] = dt
     return p
@@ -90,16 +92,17 @@ def sense_into(x, out, st, p, w):
         st[S_LPF + 2 * i + 1] = d1
         st[S_LPF + 2 * i] = d0
     scale = 1.0 if thrust_on else p[E_IDLE_SCALE]
-    for j in range(9):
+    for j in range(PROCESSES):
         a = p[E_GM_A + j]
-        st[S_GM1 + j] = a * st[S_GM1 + j] + p[E_GM_GAIN + j] * w[6 + j]
+        drive = scale if j < 9 else 1.0
+        st[S_GM1 + j] = a * st[S_GM1 + j] + drive * p[E_GM_GAIN + j] * w[6 + j]
         st[S_GM2 + j] = a * st[S_GM2 + j] + (1.0 - a) * st[S_GM1 + j]
     for i in range(3):
-        out[1 + i] += scale * st[S_GM2 + i]
-        out[4 + i] += scale * st[S_GM2 + 3 + i]
+        out[1 + i] += st[S_GM2 + i] + st[S_GM2 + 9 + i]
+        out[4 + i] += st[S_GM2 + 3 + i] + st[S_GM2 + 12 + i]
     err = np.empty(3)
     for i in range(3):
-        err[i] = scale * st[S_GM2 + 6 + i]
+        err[i] = st[S_GM2 + 6 + i] + st[S_GM2 + 15 + i]
     if err[0] != 0.0 or err[1] != 0.0 or err[2] != 0.0:
         sig = mrp_integrate(x[7:10], err, 1.0)
         out[7], out[8], out[9] = sig[0], sig[1], sig[2]
@@ -117,12 +120,13 @@ class Estimator:
         self._noise = np.empty((0, NOISE_PER_STEP))
         self._k = 0
         # Start the Gauss-Markov processes in their stationary distribution.
-        gain = self.params[E_GM_GAIN:E_GM_GAIN + 9]
-        a = self.params[E_GM_A:E_GM_A + 9]
+        gain = self.params[E_GM_GAIN:E_GM_GAIN + PROCESSES]
+        a = self.params[E_GM_A:E_GM_A + PROCESSES]
         s1 = np.where(a < 1.0, gain / np.sqrt(np.maximum(1.0 - a * a, 1e-300)), 0.0)
-        w = self.rng.standard_normal((2, 9))
-        self.state[S_GM1:S_GM1 + 9] = s1 * w[0]
-        self.state[S_GM2:S_GM2 + 9] = 0.5 * s1 * w[0] + 0.5 * s1 * w[1]
+        s1[:9] *= self.params[E_IDLE_SCALE]             # it boots on the ground, motors off
+        w = self.rng.standard_normal((2, PROCESSES))
+        self.state[S_GM1:S_GM1 + PROCESSES] = s1 * w[0]
+        self.state[S_GM2:S_GM2 + PROCESSES] = 0.5 * s1 * w[0] + 0.5 * s1 * w[1]
 
     def configure(self, vehicle: Vehicle, gyro_cutoff_hz: float) -> None:
         """New vehicle values or IMU_GYRO_CUTOFF; the processes keep their state."""

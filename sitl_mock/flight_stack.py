@@ -427,8 +427,9 @@ class FlightStack:
         body_z = 2.0 * np.array((q[1] * q[3] + q[0] * q[2], q[2] * q[3] - q[0] * q[1],
                                  0.5 - q[1] * q[1] - q[2] * q[2]))
         self.thrust_sp = max(0.0, float(-thr @ body_z))
-        if self.maybe_landed and self.pos_ctl.velocity_sp[2] > 0.1:
-            self.thrust_sp = 0.0
+        if (self.ground_contact or self.maybe_landed) and not self.landed:
+            self.thrust_sp = 0.0                # PX4's position control idles on ground contact
+            self.pos_ctl.reset()
         self.rate_sp = self._attitude_rates(q, self.q_sp, math.nan)
         return bool(self.pos_ctl.velocity_sp[2] > DESCENT_VZ_THRESHOLD)
 

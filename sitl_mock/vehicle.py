@@ -55,23 +55,30 @@ class Sensors:
 class Estimate:
     """PX4's estimate (EKF2 on SIH's GPS, baro and magnetometer) as truth plus smooth random errors.
 
-    Each NED axis of the position and velocity error, and each body axis of the attitude
-    error, is an independent second-order Gauss-Markov process (white noise through two
-    equal first-order lags) with the given standard deviation and 1/e correlation time.
-    Zero standard deviations give the paper's perfect estimate.
+    Each NED axis of the position and velocity error, and each body axis of the attitude error,
+    is the sum of two independent second-order Gauss-Markov processes (white noise through two
+    equal first-order lags): a fast one (``*_error``, 1/e correlation time ``*_time``) and a slow
+    bias (``*_bias``, ``bias_time``). While the rotors give no thrust the noise driving the fast
+    ones is scaled by ``idle_scale`` (SIH's IMU is quiet then), so they decay over their own
+    correlation times. All zero: the paper's perfect estimate.
     """
 
     position_error: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 20.0, length=3, doc="m, NED")
-    position_time: tuple[float, ...] = param((5.0, 5.0, 5.0), 0.05, 1000.0, length=3, doc="s, 1/e time")
+    position_time: tuple[float, ...] = param((3.0, 3.0, 3.0), 0.05, 1000.0, length=3, doc="s, 1/e time")
+    position_bias: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 20.0, length=3, doc="m, NED")
     velocity_error: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 10.0, length=3, doc="m/s, NED")
     velocity_time: tuple[float, ...] = param((2.0, 2.0, 2.0), 0.05, 1000.0, length=3, doc="s, 1/e time")
+    velocity_bias: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 10.0, length=3, doc="m/s, NED")
     attitude_error: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 0.5, length=3, doc="rad, body roll/pitch/yaw")
     attitude_time: tuple[float, ...] = param((2.0, 2.0, 2.0), 0.05, 1000.0, length=3, doc="s, 1/e time")
-    idle_scale: float = param(1.0, 0.0, 1.0, doc="error scale while the rotors give no thrust (on the ground)")
+    attitude_bias: tuple[float, ...] = param((0.0, 0.0, 0.0), 0.0, 0.5, length=3, doc="rad, body roll/pitch/yaw")
+    bias_time: float = param(100.0, 0.05, 100000.0, doc="s, 1/e time of the biases")
+    idle_scale: float = param(1.0, 0.0, 1.0, doc="scale of the fast errors' noise while the rotors give no thrust")
 
     @property
     def perfect(self) -> bool:
-        return not any(self.position_error + self.velocity_error + self.attitude_error)
+        return not any(self.position_error + self.velocity_error + self.attitude_error + self.position_bias
+                       + self.velocity_bias + self.attitude_bias)
 
 
 @dataclass(frozen=True)
