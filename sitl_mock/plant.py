@@ -186,14 +186,15 @@ class Plant:
     """The vehicle of a vehicle file under a disturbance; ``step(state, command, dt)``."""
 
     def __init__(self, vehicle: Vehicle, disturbance: Disturbance | None = None):
-        self.vehicle = vehicle
         self.disturbance = disturbance or Disturbance("none")
-        self.params = pack_params(vehicle)
+        self.set_vehicle(vehicle)
 
     def set_vehicle(self, vehicle: Vehicle) -> None:
         """Change the true parameters from now on (e.g. a payload drop)."""
         self.vehicle = vehicle
         self.params = pack_params(vehicle)
+        self.params_held = self.params.copy()
+        self.params_held[P_TAU] = 0.0
 
     def initial_state(self, position=(0.0, 0.0, 0.0), yaw: float = 0.0, t: float = 0.0) -> np.ndarray:
         """At rest, level, heading ``yaw`` [rad]; on the ground if ``position`` is below it."""
@@ -209,6 +210,19 @@ class Plant:
 
     def advance(self, state: np.ndarray, command: np.ndarray, dt: float, n: int) -> np.ndarray:
         return rk4_advance(state, command, dt, n, self.params, self.disturbance.packed)
+
+    def advance_held(self, state: np.ndarray, rotors: np.ndarray, dt: float, n: int) -> np.ndarray:
+        """``advance`` with the rotor thrusts held at ``rotors`` (0..1): the caller runs the motor lag."""
+        return rk4_advance(state, rotors, dt, n, self.params_held, self.disturbance.packed)
+
+    def motor_step(self, rotors: np.ndarray, command: np.ndarray, dt: float) -> np.ndarray:
+        """SIH's motor lag (sih.cpp read_motors), once per actuator update of period dt [s]:
+        u <- u + dt / SIH_T_TAU (u_sp - u), commands clamped to 0..1."""
+        tau = self.vehicle.rotors.time_constant
+        target = np.clip(command, 0.0, 1.0)
+        if tau <= 0.0:
+            return target
+        return rotors + min(dt / tau, 1.0) * (target - rotors)
 
     def allocate(self, thrust: float, torque: np.ndarray) -> tuple[np.ndarray, bool]:
         return allocate(float(thrust), np.asarray(torque, dtype=np.float64), self.params)

@@ -466,8 +466,9 @@ class MockServer:
         if self.k % FLIGHT_STACK_EVERY == 0:
             self.x_est = self.estimator.update(self.x)
             self.rotor_cmd = self.fs.step(self.t, FLIGHT_STACK_DT, self.x_est, self._range_distance())
+            self.x[13:17] = self.plant.motor_step(self.x[13:17], self.rotor_cmd, FLIGHT_STACK_DT)
         self.prev_vel = self.x[4:7].copy()
-        self.x = self.plant.advance(self.x, self.rotor_cmd, PHYSICS_DT, int(round(TICK / PHYSICS_DT)))
+        self.x = self.plant.advance_held(self.x, self.x[13:17], PHYSICS_DT, int(round(TICK / PHYSICS_DT)))
         self.k += 1
         self.t = self.k * TICK
         self._report()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
 import tempfile
@@ -39,6 +40,9 @@ def flight_figures(control: dict) -> dict:
     for axis, name in (("x", "roll"), ("y", "pitch")):
         w = control[f"omega_{axis}"][mission]
         out[f"{name}_rate_rms"] = float(np.sqrt(np.mean(w ** 2)))
+    # A limit cycle's direction in the roll/pitch plane is not set by the (symmetric) vehicle: compare
+    # the tilt rate too.
+    out["tilt_rate_rms"] = float(np.hypot(out["roll_rate_rms"], out["pitch_rate_rms"]))
     w = control["omega_x"][mission]
     if w.size > 16:
         dt = float(np.median(np.diff(t)))
@@ -68,7 +72,7 @@ def fly_px4(controller: str, mission: str, work: Path) -> dict:
     try:
         started = time.time()
         proc = subprocess.run([sys.executable, "-m", "companion.cli", "--connect", px4.connect, "--mission", mission,
-                               "--controller", controller, "--yes", "--quiet", "--log-dir", str(work / "logs")],
+                               "--controller", controller, "--yes", "--log-dir", str(work / "logs")],
                               cwd=ROOT, capture_output=True, text=True, timeout=300)
         wall = time.time() - started
     finally:
@@ -77,7 +81,10 @@ def fly_px4(controller: str, mission: str, work: Path) -> dict:
     if not logs:
         return {"status": f"no log (exit {proc.returncode}): {proc.stderr.strip()[-200:]}"}
     figures = flight_figures(load_control(logs[-1], work / "csv"))
-    figures.update(status="ok" if proc.returncode == 0 else f"exit {proc.returncode}", wall_s=round(wall, 1))
+    reason = "" if proc.returncode == 0 else next(
+        (line.split("result: ", 1)[1] for line in proc.stdout.splitlines() if "result: " in line), "")
+    figures.update(status="ok" if proc.returncode == 0 else f"exit {proc.returncode} {reason}".strip(),
+                   wall_s=round(wall, 1))
     return figures
 
 
@@ -93,6 +100,7 @@ def fly_on_mock(controller: str, mission: str, work: Path) -> dict:
 
 
 METRICS = (("roll_rate_rms", "roll rate RMS [rad/s]", 1.0), ("pitch_rate_rms", "pitch rate RMS [rad/s]", 1.0),
+           ("tilt_rate_rms", "roll and pitch rate RMS [rad/s]", 1.0),
            ("estimate_vs_reference_mission_rms", "estimate vs reference, mission [cm]", 100.0),
            ("estimate_vs_reference_takeoff_rms", "estimate vs reference, take-off [cm]", 100.0),
            ("roll_peak_hz", "roll rate spectral peak [Hz]", 1.0))
@@ -126,6 +134,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     peers = [x for x in args.peers.split(",") if x]
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))      # stop PX4 (finally) on a plain kill too
     if "px4" in peers:
         from px4_sitl import missing_reason, px4_sitl_script
         if px4_sitl_script() is None:

@@ -31,6 +31,7 @@ import datetime
 import json
 import math
 import os
+import signal
 import struct
 import sys
 import time
@@ -610,6 +611,8 @@ def figures_of(name: str, f: Flight) -> dict:
         hb = f.series("heartbeat")
         out["heartbeats_after_disarm_streaming"] = heartbeats_after(hb, event_time(ev, "disarmed"), stop)
         out["heartbeats_after_setpoints_stop"] = heartbeats_after(hb, stop)
+        not_ready = hb[(hb[:, 0] > stop) & (hb[:, 3] == 0)]
+        out["status_0_after_setpoints_stop_s"] = round(float(not_ready[0, 0] - stop), 3) if len(not_ready) else None
         return out
     if name == "streams":
         return {"stream_rates_disarmed": getattr(f, "stream_rates_disarmed", {})}
@@ -805,6 +808,7 @@ def main(argv=None) -> int:
             print(f"{name} (PX4 -> mock):\n  " + "\n  ".join(side_by_side(recorded, figures)), flush=True)
         return 0
     from px4_sitl import missing_reason, px4_sitl_script
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))      # stop PX4 (finally) on a plain kill too
     if px4_sitl_script() is None:
         print(f"record_px4_traces: {missing_reason()}", file=sys.stderr)
         return 2
