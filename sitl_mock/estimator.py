@@ -4,7 +4,8 @@
 flight-stack step and returns the state PX4's controllers and telemetry see, in the same layout:
 
 - position and velocity [m, m/s, NED] plus the estimate's errors, attitude turned by its error
-  (``Vehicle.estimate``: fast errors and slow biases, second-order Gauss-Markov processes);
+  (``Vehicle.estimate``: fast errors and slow biases, second-order Gauss-Markov processes; the
+  velocity error holds the fast position error's rate plus an error of its own);
 - body rates [rad/s, FRD] = PX4's ``vehicle_angular_velocity``: the true rate plus SIH's gyro
   noise (``Vehicle.sensors``, rescaled from SIH's sample rate to ``dt``) through PX4's
   IMU_GYRO_CUTOFF two-pole low-pass.
@@ -23,18 +24,24 @@ from numba import njit
 from companion.mrp import mrp_integrate
 from sitl_mock.vehicle import Vehicle
 
-# 1/e time of the autocorrelation (1 + t/tau) exp(-t/tau) of two equal first-order lags, in tau.
+# 1/e time of the autocorrelation of white noise through two (three) equal first-order lags, in tau:
+# (1 + u) exp(-u) = 1/e and (1 + u + u^2/3) exp(-u) = 1/e.
 SECOND_ORDER_E_FOLD = 2.1462
+THIRD_ORDER_E_FOLD = 2.9217
+# Variance of the last of two (three) lags over that of the first.
+SECOND_ORDER_VARIANCE, THIRD_ORDER_VARIANCE = 0.5, 0.375
 NOISE_BLOCK = 4096
 PROCESSES = 18              # 9 error channels (position, velocity, attitude x 3), fast and bias
 NOISE_PER_STEP = 6 + PROCESSES   # 3 gyro, 3 accel, one per process
 # Packed parameters.
-(E_GYRO, E_GYRO_IDLE, E_ACCEL, E_ACCEL_IDLE, E_LPF, E_GM_A, E_GM_GAIN, E_IDLE_SCALE, E_DT) = (
-    0, 3, 4, 7, 8, 13, 13 + PROCESSES, 13 + 2 * PROCESSES, 14 + 2 * PROCESSES)
-PARAM_SIZE = 15 + 2 * PROCESSES
-# Filter and process state.
+(E_GYRO, E_GYRO_IDLE, E_ACCEL, E_ACCEL_IDLE, E_LPF, E_GM_A, E_GM_GAIN, E_IDLE_SCALE, E_DT, E_RATE) = (
+    0, 3, 4, 7, 8, 13, 13 + PROCESSES, 13 + 2 * PROCESSES, 14 + 2 * PROCESSES, 15 + 2 * PROCESSES)
+PARAM_SIZE = 18 + 2 * PROCESSES
+# Filter and process state; the fast position errors have a third stage (S_GM3) so that their rate,
+# which the velocity error holds too, is smooth.
 S_LPF, S_GM1, S_GM2, S_RAW, S_ACC = 0, 6, 6 + PROCESSES, 6 + 2 * PROCESSES, 9 + 2 * PROCESSES
-STATE_SIZE = 12 + 2 * PROCESSES
+S_GM3 = 12 + 2 * PROCESSES
+STATE_SIZE = 15 + 2 * PROCESSES
 
 
 def lowpass2p_coefficients(sample_hz: float, cutoff_hz: float) -> np.ndarray:
@@ -61,11 +68,15 @@ def pack_estimator(vehicle: Vehicle, dt: float, gyro_cutoff_hz: float) -> np.nda
     sigmas = np.array(e.position_error + e.velocity_error + e.attitude_error
                       + e.position_bias + e.velocity_bias + e.attitude_bias)
     times = np.array(e.position_time + e.velocity_time + e.attitude_time + (e.bias_time,) * 9)
-    a = np.exp(-dt * SECOND_ORDER_E_FOLD / times)
+    folds = np.full(PROCESSES, SECOND_ORDER_E_FOLD)
+    variances = np.full(PROCESSES, SECOND_ORDER_VARIANCE)
+    folds[:3], variances[:3] = THIRD_ORDER_E_FOLD, THIRD_ORDER_VARIANCE
+    a = np.exp(-dt * folds / times)
     p[E_GM_A:E_GM_A + PROCESSES] = a
-    p[E_GM_GAIN:E_GM_GAIN + PROCESSES] = math.sqrt(2.0) * sigmas * np.sqrt(1.0 - a * a)
+    p[E_GM_GAIN:E_GM_GAIN + PROCESSES] = sigmas / np.sqrt(variances) * np.sqrt(1.0 - a * a)
     p[E_IDLE_SCALE] = e.idle_scale
     p[E_DT] = dt
+    p[E_RATE:E_RATE + 3] = THIRD_ORDER_E_FOLD / np.array(e.position_time)      # 1/tau of the position error
     return p
 
 
@@ -98,8 +109,11 @@ def sense_into(x, out, st, p, w):
         st[S_GM1 + j] = a * st[S_GM1 + j] + drive * p[E_GM_GAIN + j] * w[6 + j]
         st[S_GM2 + j] = a * st[S_GM2 + j] + (1.0 - a) * st[S_GM1 + j]
     for i in range(3):
-        out[1 + i] += st[S_GM2 + i] + st[S_GM2 + 9 + i]
-        out[4 + i] += st[S_GM2 + 3 + i] + st[S_GM2 + 12 + i]
+        a = p[E_GM_A + i]
+        st[S_GM3 + i] = a * st[S_GM3 + i] + (1.0 - a) * st[S_GM2 + i]
+        out[1 + i] += st[S_GM3 + i] + st[S_GM2 + 9 + i]
+        # The fast position error's own rate (d y3/dt = (y2 - y3) / tau), plus the independent error.
+        out[4 + i] += p[E_RATE + i] * (st[S_GM2 + i] - st[S_GM3 + i]) + st[S_GM2 + 3 + i] + st[S_GM2 + 12 + i]
     err = np.empty(3)
     for i in range(3):
         err[i] = st[S_GM2 + 6 + i] + st[S_GM2 + 15 + i]
@@ -120,13 +134,16 @@ class Estimator:
         self._noise = np.empty((0, NOISE_PER_STEP))
         self._k = 0
         # Start the Gauss-Markov processes in their stationary distribution.
+        # Stationary covariance of the stages of equal lags, in units of the first stage's variance.
         gain = self.params[E_GM_GAIN:E_GM_GAIN + PROCESSES]
         a = self.params[E_GM_A:E_GM_A + PROCESSES]
         s1 = np.where(a < 1.0, gain / np.sqrt(np.maximum(1.0 - a * a, 1e-300)), 0.0)
         s1[:9] *= self.params[E_IDLE_SCALE]             # it boots on the ground, motors off
-        w = self.rng.standard_normal((2, PROCESSES))
-        self.state[S_GM1:S_GM1 + PROCESSES] = s1 * w[0]
-        self.state[S_GM2:S_GM2 + PROCESSES] = 0.5 * s1 * w[0] + 0.5 * s1 * w[1]
+        chol = np.linalg.cholesky(np.array([[1.0, 0.5, 0.25], [0.5, 0.5, 0.375], [0.25, 0.375, 0.375]]))
+        stages = (chol @ self.rng.standard_normal((3, PROCESSES))) * s1
+        self.state[S_GM1:S_GM1 + PROCESSES] = stages[0]
+        self.state[S_GM2:S_GM2 + PROCESSES] = stages[1]
+        self.state[S_GM3:S_GM3 + 3] = stages[2, :3]
 
     def configure(self, vehicle: Vehicle, gyro_cutoff_hz: float) -> None:
         """New vehicle values or IMU_GYRO_CUTOFF; the processes keep their state."""

@@ -56,9 +56,11 @@ class Estimate:
     """PX4's estimate (EKF2 on SIH's GPS, baro and magnetometer) as truth plus smooth random errors.
 
     Each NED axis of the position and velocity error, and each body axis of the attitude error,
-    is the sum of two independent second-order Gauss-Markov processes (white noise through two
-    equal first-order lags): a fast one (``*_error``, 1/e correlation time ``*_time``) and a slow
-    bias (``*_bias``, ``bias_time``). While the rotors give no thrust the noise driving the fast
+    is the sum of two independent Gauss-Markov processes (white noise through two, for the fast
+    position error three, equal first-order lags): a fast one (``*_error``, 1/e correlation time ``*_time``) and a slow
+    bias (``*_bias``, ``bias_time``). The velocity error also holds the rate of the fast position
+    error (as an integrating filter's would); ``velocity_*`` is the part of its own, inconsistent with
+    the position. While the rotors give no thrust the noise driving the fast
     ones is scaled by ``idle_scale`` (SIH's IMU is quiet then), so they decay over their own
     correlation times. All zero: the paper's perfect estimate.
     """

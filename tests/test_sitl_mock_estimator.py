@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from sitl_mock.estimator import SECOND_ORDER_E_FOLD, Estimator, lowpass2p_coefficients
+from sitl_mock.estimator import THIRD_ORDER_E_FOLD, Estimator, lowpass2p_coefficients
 from sitl_mock.plant import Plant
 from sitl_mock.vehicle import Estimate, Sensors, load_vehicle
 
@@ -65,5 +65,15 @@ def test_estimate_errors_have_the_configured_spread_and_correlation_time():
     z = e[:, 0] - e[:, 0].mean()
     lag = int(2.0 / DT)
     assert z[:-lag] @ z[lag:] / (z @ z) == pytest.approx(np.exp(-1.0), abs=0.06)
-    # The error is smooth (second order): its derivative has the finite RMS sigma / tau.
-    assert np.std(np.diff(e[:, 1])) / DT == pytest.approx(0.2 * SECOND_ORDER_E_FOLD / 2.0, rel=0.1)
+    # The error is smooth (third order): its derivative has the finite RMS sigma / (sqrt(3) tau).
+    assert np.std(np.diff(e[:, 1])) / DT == pytest.approx(0.2 * THIRD_ORDER_E_FOLD / 2.0 / np.sqrt(3), rel=0.1)
+
+
+def test_velocity_error_holds_the_position_errors_rate():
+    """With only a fast position error, the estimated velocity is the derivative of the estimated position."""
+    error = Estimate(position_error=(0.2, 0.2, 0.2), position_time=(2.0, 2.0, 2.0))
+    est = Estimator(dataclasses.replace(PAPER, estimate=error), DT, 40.0, seed=7)
+    x = hovering_state()
+    rows = np.array([est.update(x)[1:7].copy() for _ in range(int(200.0 / DT))])
+    derivative = np.gradient(rows[:, 0:3], DT, axis=0)
+    assert np.sqrt(np.mean((rows[:, 3:6] - derivative) ** 2)) < 0.02 * np.std(rows[:, 3:6])

@@ -17,7 +17,6 @@ import json
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -88,9 +87,10 @@ def fly_px4(controller: str, mission: str, work: Path) -> dict:
     return figures
 
 
-def fly_on_mock(controller: str, mission: str, work: Path) -> dict:
+def fly_on_mock(controller: str, mission: str, work: Path, seed: int = 0) -> dict:
     from fly_mock import fly
-    flight = fly(mission, ["--lockstep"], ["--controller", controller, "--quiet"], log_dir=work / "logs")
+    flight = fly(mission, ["--lockstep", "--seed", str(seed)], ["--controller", controller, "--quiet"],
+                 log_dir=work / "logs")
     if flight.log_path is None:
         return {"status": f"no log (exit {flight.returncode})"}
     figures = flight_figures(load_control(flight.log_path, work / "csv"))
@@ -130,7 +130,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--flights", default=",".join(FLIGHTS), help="comma-separated CONTROLLER:MISSION")
     p.add_argument("--peers", default="px4,mock", help="px4, mock or both")
+    p.add_argument("--seeds", default="0", help="comma-separated mock seeds (its noise and estimate errors); "
+                                                "with several, the mock's figures are their means")
     args = p.parse_args(argv)
+    seeds = [int(v) for v in args.seeds.split(",") if v]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     peers = [x for x in args.peers.split(",") if x]
@@ -145,9 +148,16 @@ def main(argv=None) -> int:
         controller, mission = flight.split(":")
         results[flight] = {}
         for peer in peers:
-            with tempfile.TemporaryDirectory(prefix=f"mock_vs_px4_{peer}_") as tmp:
-                fly = fly_px4 if peer == "px4" else fly_on_mock
-                results[flight][peer] = fly(controller, mission, Path(tmp))
+            if peer == "px4":
+                results[flight][peer] = fly_px4(controller, mission, out / f"{controller}_{mission}_px4")
+            else:
+                runs = [fly_on_mock(controller, mission, out / f"{controller}_{mission}_mock_{seed}", seed)
+                        for seed in seeds]
+                merged = {k: float(np.mean([r[k] for r in runs])) for k in runs[0] if isinstance(runs[0][k], float)}
+                merged["status"] = ", ".join(sorted({r["status"] for r in runs}))
+                if len(runs) > 1:
+                    merged["seeds"] = {k: [round(r[k], 4) for r in runs] for k, _, _ in METRICS if k in runs[0]}
+                results[flight][peer] = merged
             print(f"{flight} on {peer}: {json.dumps(results[flight][peer])}", flush=True)
     (out / "mock_vs_px4.json").write_text(json.dumps(results, indent=1) + "\n")
     (out / "mock_vs_px4.md").write_text(markdown(results))
