@@ -177,6 +177,18 @@ def rk4_advance(x, command, dt, n, p, dist):
 
 
 @njit(cache=True)
+def motor_update(rotors, command, dt, tau):
+    """SIH's motor lag (sih.cpp read_motors) for one actuator update of period dt [s]: each rotor moves
+    dt / tau of the way to its command (clamped to 0..1); tau <= 0: at once."""
+    out = np.empty(4)
+    share = 1.0 if tau <= 0.0 else min(dt / tau, 1.0)
+    for i in range(4):
+        target = min(max(command[i], 0.0), 1.0)
+        out[i] = rotors[i] + share * (target - rotors[i])
+    return out
+
+
+@njit(cache=True)
 def rk4_step(x, command, dt, p, dist):
     """One RK4 step of length dt [s] with the rotor commands held; returns the new state."""
     return rk4_advance(x, command, dt, 1, p, dist)
@@ -216,13 +228,8 @@ class Plant:
         return rk4_advance(state, rotors, dt, n, self.params_held, self.disturbance.packed)
 
     def motor_step(self, rotors: np.ndarray, command: np.ndarray, dt: float) -> np.ndarray:
-        """SIH's motor lag (sih.cpp read_motors), once per actuator update of period dt [s]:
-        u <- u + dt / SIH_T_TAU (u_sp - u), commands clamped to 0..1."""
-        tau = self.vehicle.rotors.time_constant
-        target = np.clip(command, 0.0, 1.0)
-        if tau <= 0.0:
-            return target
-        return rotors + min(dt / tau, 1.0) * (target - rotors)
+        """SIH's motor lag once per actuator update of period dt [s] (``motor_update``)."""
+        return motor_update(rotors, command, dt, self.params[P_TAU])
 
     def allocate(self, thrust: float, torque: np.ndarray) -> tuple[np.ndarray, bool]:
         return allocate(float(thrust), np.asarray(torque, dtype=np.float64), self.params)

@@ -83,6 +83,7 @@ class Telemetry:
         self.omega = np.zeros(3)
         self.pos = np.zeros(3)
         self.vel = np.zeros(3)
+        self.geodetic = (0, 0, 0.0)
         self.accel_body = np.zeros(3)
         self.gyro_raw = np.zeros(3)
         self.mag_body = np.zeros(3)
@@ -181,6 +182,7 @@ class MockServer:
         tm.vel = est[4:7].copy()
         tm.q = mrp_to_quat(est[7:10])
         tm.euler = quat_to_euler(tm.q)
+        tm.geodetic = self._geodetic(tm.pos)
         return tm
 
     def _range_distance(self) -> float:
@@ -228,7 +230,7 @@ class MockServer:
         elif mid == ID["SYSTEM_TIME"]:
             mio.send_system_time(link, t, self.epoch_us + mio.boot_us(t))
         elif mid == ID["GLOBAL_POSITION_INT"]:
-            lat, lon, alt = self._geodetic(tm.pos)
+            lat, lon, alt = tm.geodetic
             mio.send_global_position_int(link, t, lat, lon, alt, fs.home[2] - tm.pos[2], tm.vel, tm.euler[2])
         elif mid == ID["HOME_POSITION"]:
             lat, lon, alt = self._geodetic(fs.home)
@@ -237,11 +239,11 @@ class MockServer:
             mio.send_timesync(link, t, 0, int(round(t * 1e9)))
         elif mid == ID["VFR_HUD"]:
             mio.send_vfr_hud(link, t, math.hypot(tm.vel[0], tm.vel[1]), int(math.degrees(tm.euler[2]) % 360),
-                             int(round(100 * fs.thrust_sp)), self._geodetic(tm.pos)[2], -tm.vel[2])
+                             int(round(100 * fs.thrust_sp)), tm.geodetic[2], -tm.vel[2])
         elif mid == ID["ALTITUDE"]:
-            mio.send_altitude(link, t, self._geodetic(tm.pos)[2], -tm.pos[2], fs.home[2] - tm.pos[2])
+            mio.send_altitude(link, t, tm.geodetic[2], -tm.pos[2], fs.home[2] - tm.pos[2])
         elif mid == ID["GPS_RAW_INT"]:
-            lat, lon, alt = self._geodetic(tm.pos)
+            lat, lon, alt = tm.geodetic
             mio.send_gps_raw_int(link, t, lat, lon, alt, tm.vel, tm.euler[2])
         elif mid == ID["SERVO_OUTPUT_RAW"]:
             mio.send_servo_output_raw(link, t, self.x[13:17])
@@ -280,7 +282,7 @@ class MockServer:
         elif mid == ID["VIBRATION"]:
             mio.send_vibration(link, t, np.array(self.vehicle.sensors.accel_noise) * 0.1)
         elif mid == ID["OPEN_DRONE_ID_LOCATION"]:
-            lat, lon, alt = self._geodetic(tm.pos)
+            lat, lon, alt = tm.geodetic
             mio.send_open_drone_id_location(link, t, lat, lon, alt, fs.home[2] - tm.pos[2], tm.vel,
                                             math.degrees(tm.euler[2]))
         elif mid == ID["OPEN_DRONE_ID_SYSTEM"]:
