@@ -267,7 +267,8 @@ def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path):
 
 
 def test_sigint_lands_under_control_and_exits_1(tmp_path):
-    flight = fly("circle", ["--lockstep"], [], log_dir=tmp_path / "logs",
+    """The final height check reads the estimate: the paper vehicle's is the truth."""
+    flight = fly("circle", ["--lockstep", *PAPER], [], log_dir=tmp_path / "logs",
                  during=_during_mission(lambda proc, ports: proc.send_signal(signal.SIGINT)))
     assert flight.returncode == 1, flight.stdout + flight.stderr
     assert "landing under control" in flight.stdout and "phase: disarmed" in flight.stdout

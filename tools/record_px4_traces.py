@@ -52,6 +52,9 @@ OFFBOARD, HOLD, LAND = 393216, 50593792, 100925440
 ON_GROUND, IN_AIR, LANDING = 1, 2, 4
 STREAM_RATES = {"ODOMETRY": 100.0, "ATTITUDE": 250.0, "ATTITUDE_TARGET": 250.0, "HIGHRES_IMU": 250.0,
                 "SERVO_OUTPUT_RAW": 100.0}
+# On the mock only what the figures use, and the other fast streams slowed: fewer datagrams per frame.
+MOCK_STREAM_RATES = {"ODOMETRY": 100.0, "ATTITUDE": 250.0, "ATTITUDE_TARGET": 50.0, "HIGHRES_IMU": 1.0,
+                     "ATTITUDE_QUATERNION": 1.0, "GLOBAL_POSITION_INT": 1.0, "LOCAL_POSITION_NED": 1.0}
 RECORDED_PARAMS = ("SIH_", "MC_", "IMU_", "MPC_", "COM_DISARM", "COM_SPOOLUP", "COM_OF_LOSS_T", "LNDMC_",
                    "CA_ROTOR_COUNT", "THR_MDL_FAC", "EKF2_GPS_", "EKF2_HGT_REF", "SENS_EN_", "MIS_TAKEOFF_ALT",
                    "RTL_RETURN_ALT")
@@ -754,7 +757,10 @@ def fly_mock(name: str, mock_args=(), seed: int = 1) -> tuple[Flight, dict]:
     from px4_sitl import TruthRecorder
 
     gcs_remote, ob_remote, gcs_local, ob_local, display_remote, display_local = free_udp_ports(6)
-    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--quiet", "--lockstep", "--lockstep-grace", "0.02",
+    # Where the script leaves periods without a setpoint (the default 30 Hz frames of "streams", the
+    # silence after "offboard_land") the mock advances on its grace timer: keep that short there.
+    grace = "0.002" if name in ("streams", "offboard_land") else "0.02"
+    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--quiet", "--lockstep", "--lockstep-grace", grace,
                              "--disturbance", "none", "--seed", str(seed), "--gcs-port", str(gcs_local),
                              "--gcs-remote-port", str(gcs_remote), "--onboard-port", str(ob_local),
                              "--onboard-remote-port", str(ob_remote), "--display-port", str(display_local),
@@ -763,7 +769,7 @@ def fly_mock(name: str, mock_args=(), seed: int = 1) -> tuple[Flight, dict]:
         with TruthRecorder(display_remote) as truth:
             f = Flight(f"udpin:127.0.0.1:{ob_remote}", 1, truth)
             try:
-                f.start({} if name == "streams" else STREAM_RATES)
+                f.start({} if name == "streams" else MOCK_STREAM_RATES)
                 f.run(SCRIPTS[name])
                 return f, figures_of(name, f)
             finally:
