@@ -39,6 +39,29 @@ def free_udp_ports(count: int) -> list[int]:
     return ports
 
 
+def start_sitl_mock(mock_args, stdout=None) -> tuple[subprocess.Popen, dict[str, int]]:
+    """``python -m sitl_mock`` on free loopback ports; (process, ports): "gcs", "onboard", "display" are
+    where a client listens, "mock_gcs", "mock_onboard" where the mock listens."""
+    gcs_remote, ob_remote, gcs_local, ob_local, display_remote, display_local = free_udp_ports(6)
+    proc = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", str(gcs_local),
+                             "--gcs-remote-port", str(gcs_remote), "--onboard-port", str(ob_local),
+                             "--onboard-remote-port", str(ob_remote), "--display-port", str(display_local),
+                             "--display-remote-port", str(display_remote), *mock_args],
+                            cwd=REPO, stdout=stdout, stderr=subprocess.STDOUT if stdout is not None else None)
+    return proc, {"gcs": gcs_remote, "onboard": ob_remote, "display": display_remote, "mock_gcs": gcs_local,
+                  "mock_onboard": ob_local}
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 5 s."""
+    proc.terminate()
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 @dataclass
 class Flight:
     """The outcome of one companion run against the mock."""
@@ -86,14 +109,10 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     mock's port first; needed with ``--latency`` in lockstep, whose first heartbeat waits for
     the clock to start).
     """
-    gcs_remote, ob_remote, gcs_local, ob_local, display_remote, display_local = free_udp_ports(6)
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="companion_logs_"))
     mock_log = tempfile.NamedTemporaryFile(prefix="mock_", suffix=".log", delete=False)
-    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", str(gcs_local),
-                             "--gcs-remote-port", str(gcs_remote), "--onboard-port", str(ob_local),
-                             "--onboard-remote-port", str(ob_remote), "--display-port", str(display_local),
-                             "--display-remote-port", str(display_remote), *mock_args],
-                            cwd=REPO, stdout=mock_log, stderr=subprocess.STDOUT)
+    mock, ports = start_sitl_mock(mock_args, stdout=mock_log)
+    ob_remote, ob_local = ports["onboard"], ports["mock_onboard"]
     t0 = time.monotonic()
     try:
         comp = subprocess.Popen([sys.executable, "-m", "companion.cli", "--connect",
@@ -101,8 +120,7 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
                                  "--log-dir", str(log_dir), *companion_args],
                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         if during is not None:
-            during(comp, {"gcs": gcs_remote, "onboard": ob_remote, "mock_gcs": gcs_local,
-                          "mock_onboard": ob_local, "mock_log": Path(mock_log.name)})
+            during(comp, {**ports, "mock_log": Path(mock_log.name)})
         try:
             out, err = comp.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -110,12 +128,7 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
             out, err = comp.communicate()
     finally:
         wall = time.monotonic() - t0
-        mock.terminate()
-        try:
-            mock.wait(5)
-        except subprocess.TimeoutExpired:
-            mock.kill()
-            mock.wait()
+        stop_process(mock)
         mock_log.close()
     logs = sorted(log_dir.glob("*.tlog"))
     mock_output = Path(mock_log.name).read_text(errors="replace")

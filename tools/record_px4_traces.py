@@ -751,23 +751,17 @@ def record(name: str, out: Path, speed: float | None = None) -> Path:
 def fly_mock(name: str, mock_args=(), seed: int = 1) -> tuple[Flight, dict]:
     """Experiment ``name`` flown on sitl_mock in lockstep (default vehicle unless ``mock_args`` say
     otherwise), with its truth from the mock's display link; (flight, figures)."""
-    import subprocess
-
-    from fly_mock import free_udp_ports
+    from fly_mock import start_sitl_mock, stop_process
     from px4_sitl import TruthRecorder
 
-    gcs_remote, ob_remote, gcs_local, ob_local, display_remote, display_local = free_udp_ports(6)
     # Where the script leaves periods without a setpoint (the default 30 Hz frames of "streams", the
     # silence after "offboard_land") the mock advances on its grace timer: keep that short there.
     grace = "0.002" if name in ("streams", "offboard_land") else "0.02"
-    mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--quiet", "--lockstep", "--lockstep-grace", grace,
-                             "--disturbance", "none", "--seed", str(seed), "--gcs-port", str(gcs_local),
-                             "--gcs-remote-port", str(gcs_remote), "--onboard-port", str(ob_local),
-                             "--onboard-remote-port", str(ob_remote), "--display-port", str(display_local),
-                             "--display-remote-port", str(display_remote), *mock_args], cwd=ROOT)
+    mock, ports = start_sitl_mock(["--quiet", "--lockstep", "--lockstep-grace", grace, "--disturbance", "none",
+                                   "--seed", str(seed), *mock_args])
     try:
-        with TruthRecorder(display_remote) as truth:
-            f = Flight(f"udpin:127.0.0.1:{ob_remote}", 1, truth)
+        with TruthRecorder(ports["display"]) as truth:
+            f = Flight(f"udpin:127.0.0.1:{ports['onboard']}", 1, truth)
             try:
                 f.start({} if name == "streams" else MOCK_STREAM_RATES)
                 f.run(SCRIPTS[name])
@@ -775,12 +769,7 @@ def fly_mock(name: str, mock_args=(), seed: int = 1) -> tuple[Flight, dict]:
             finally:
                 f.close()
     finally:
-        mock.terminate()
-        try:
-            mock.wait(5)
-        except subprocess.TimeoutExpired:
-            mock.kill()
-            mock.wait()
+        stop_process(mock)
 
 
 def side_by_side(px4_figures, mock_figures, prefix: str = "") -> list[str]:
