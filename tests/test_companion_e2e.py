@@ -1,8 +1,10 @@
 """End to end: sitl_mock and the companion as subprocesses over UDP loopback, in lockstep.
 
-Bounds: 5 cm RMS position error (the issue's goal) after the climb / after 5 s; faults must end
-with the exit code the issue names and the vehicle in the mode the companion (or the operator)
-chose. Times are simulation times from the logs, never wall-clock thresholds.
+Bounds: 5 cm RMS position error (the issue's goal) after the climb / after 5 s, derived for the
+paper's ideal vehicle: the tracking tests fly ``--vehicle paper`` (PAPER). Faults must end with the
+exit code the issue names and the vehicle in the mode the companion (or the operator) chose; those
+fly the default vehicle, PX4's SIH quad as measured. Times are simulation times from the logs,
+never wall-clock thresholds.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 RMS_BOUND = 0.05
+PAPER = ["--vehicle", "paper"]
 PARAMETER_ERROR = "mass_initial = 0.8\ninertia_initial = [0.02, 0.02, 0.024]\n"
 
 
@@ -56,7 +59,7 @@ def _summary_rms(stdout: str) -> dict:
 
 
 def test_paper_mission_with_parameter_error(tmp_path, companion_toml):
-    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "paper"],
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "paper", *PAPER],
                  ["--config", str(companion_toml(PARAMETER_ERROR))], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     c = flight.load_control(tmp_path / "csv")
@@ -87,7 +90,8 @@ def test_paper_mission_with_parameter_error(tmp_path, companion_toml):
 
 @pytest.mark.parametrize("mission", ["circle", "figure8"])
 def test_trajectories_track_within_5cm(tmp_path, companion_toml, mission):
-    flight = fly(mission, ["--lockstep"], ["--config", str(companion_toml(PARAMETER_ERROR))], log_dir=tmp_path / "logs")
+    flight = fly(mission, ["--lockstep", *PAPER], ["--config", str(companion_toml(PARAMETER_ERROR))],
+                 log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     flight.load_control(tmp_path / "csv")
     rms, mx = flight.error_after(5.0)
@@ -101,7 +105,7 @@ def test_thrust_scale_25_percent_off(tmp_path, companion_toml):
     live.bind(("127.0.0.1", 0))
     live.setblocking(False)
     config = str(companion_toml(replace=(("thrust_max = 20.0 ", "thrust_max = 25.0 "),)))
-    flight = fly("paper_takeoff_hover_land", ["--lockstep"],
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", *PAPER],
                  ["--config", config, "--live-udp", f"127.0.0.1:{live.getsockname()[1]}"], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     datagrams = []
@@ -126,12 +130,13 @@ def test_thrust_scale_25_percent_off(tmp_path, companion_toml):
 
 def test_packet_loss_and_latency(tmp_path, companion_toml):
     paper = str(companion_toml())
-    nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3"], ["--config", paper], log_dir=tmp_path / "n")
+    nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3", *PAPER], ["--config", paper],
+                  log_dir=tmp_path / "n")
     nominal.load_control(tmp_path / "ncsv")
     # A lost frame or setpoint leaves the mock waiting for its grace; 30 ms is 30 times the companion's
     # step, so a busy machine does not make it advance without the setpoint of a frame that arrived.
     lossy = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.03", "--seed", "3", "--loss", "0.1",
-                                                  "--latency", "0.01"],
+                                                  "--latency", "0.01", *PAPER],
                 ["--latency-compensation", "0.02", "--config", paper], log_dir=tmp_path / "l", connect="udpout")
     assert lossy.returncode == 0, lossy.stdout + lossy.stderr
     lossy.load_control(tmp_path / "lcsv")
@@ -143,7 +148,7 @@ def test_packet_loss_and_latency(tmp_path, companion_toml):
 @pytest.mark.parametrize("rate, latency", [(50, 0.02), (100, 0.01)])
 def test_circle_survives_link_latency(tmp_path, companion_toml, rate, latency):
     """The state predictor carries each sample over the round trip (2 x one-way latency)."""
-    flight = fly("circle", ["--lockstep", "--lockstep-period", str(1.0 / rate), "--latency", str(latency)],
+    flight = fly("circle", ["--lockstep", "--lockstep-period", str(1.0 / rate), "--latency", str(latency), *PAPER],
                  ["--rate", str(rate), "--latency-compensation", str(2 * latency), "--config", str(companion_toml())],
                  log_dir=tmp_path / "logs", connect="udpout")
     assert flight.returncode == 0, flight.stdout + flight.stderr
@@ -162,7 +167,8 @@ def _during_mission(action):
 
 def test_baseline_controller_flies_over_mavlink(tmp_path):
     """--controller cascade: the PX4-style baseline through the same program, exact model."""
-    flight = fly("paper_takeoff_hover_land", ["--lockstep"], ["--controller", "cascade"], log_dir=tmp_path / "logs")
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", *PAPER], ["--controller", "cascade"],
+                 log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     flight.load_control(tmp_path / "csv")
     rms, _ = flight.error_after(6.0)
@@ -218,7 +224,7 @@ def test_mode_change_by_second_client_yields(tmp_path):
     assert not any(m.get_type() == "COMMAND_LONG" and m.command == 176 for m in msgs[first_pos:])
 
 
-def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path):
+def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path, companion_toml):
     """Random, truncated and corrupted datagrams at the companion's port during the mission."""
     rng = np.random.default_rng(5)
     valid = mavutil.mavlink.MAVLink(None, 1, 1).heartbeat_encode(2, 12, 129, 393216, 4, 3).pack(
@@ -238,8 +244,8 @@ def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path):
                 data = bytes(bad)
             sock.sendto(data, ("127.0.0.1", ports["onboard"]))
         sock.close()
-    flight = fly("paper_takeoff_hover_land", ["--lockstep"], [], log_dir=tmp_path / "logs",
-                 during=_during_mission(blast))
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", *PAPER], ["--config", str(companion_toml())],
+                 log_dir=tmp_path / "logs", during=_during_mission(blast))
     assert flight.returncode == 0, flight.stdout + flight.stderr
     assert "Traceback" not in flight.stderr
     flight.load_control(tmp_path / "csv")
@@ -250,7 +256,8 @@ def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path):
 
 
 def test_sigint_lands_under_control_and_exits_1(tmp_path):
-    flight = fly("circle", ["--lockstep"], [], log_dir=tmp_path / "logs",
+    """The final height check reads the estimate: the paper vehicle's is the truth."""
+    flight = fly("circle", ["--lockstep", *PAPER], [], log_dir=tmp_path / "logs",
                  during=_during_mission(lambda proc, ports: proc.send_signal(signal.SIGINT)))
     assert flight.returncode == 1, flight.stdout + flight.stderr
     assert "landing under control" in flight.stdout and "phase: disarmed" in flight.stdout
@@ -269,7 +276,7 @@ def test_bad_config_exit_2_one_line(tmp_path, companion_toml):
 def test_px4_position_flyer_hands_the_reference_to_px4(tmp_path):
     """--controller px4_position: in flight only SET_POSITION_TARGET_LOCAL_NED (the reference, 50 Hz), body
     rates only before arming and for the thrust cut; the same sequence ends disarmed."""
-    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-period", "0.02"],
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-period", "0.02", *PAPER],
                  ["--controller", "px4_position", "--rate", "50"], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     msgs = _tlog_messages(flight.log_path)
@@ -284,4 +291,4 @@ def test_px4_position_flyer_hands_the_reference_to_px4(tmp_path):
                    max(i for i, m in enumerate(msgs) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"))
     assert not any(m.get_type() == "SET_ATTITUDE_TARGET" for m in msgs[first:last])
     rms, _ = flight.error_after(6.0, phases=("mission",))
-    assert rms < 0.1                                         # PX4's (the mock's) position control holds the hover
+    assert rms < 0.1                  # the mock's position control holds the hover on a perfect estimate

@@ -3,7 +3,8 @@
 
     python tools/compare.py [--quick] [--sweep] [--wind] [--workers N] [--dask ADDRESS] --out DIR
 
-Every case flies the default vehicle with the paper's disturbance and, unless a sweep
+Every case flies the paper's ideal vehicle (``config/vehicles/paper.toml``; the MAVLink path gives
+it to the mock as ``--vehicle paper``) with the paper's disturbance and, unless a sweep
 says otherwise, a model of 0.8 x the true mass and inertia for every controller.
 ``--wind`` adds the outdoor cases: a gusty day (a mean wind force of 3 N plus Dryden
 turbulence of 1 N, no paper disturbance) and SIH's linear drag (1 N/(m/s), paper disturbance)
@@ -158,9 +159,12 @@ class LinkModel:
         return ControlOutput(active.thrust, torque, active.omega_c, active.signals, active.saturated)
 
 
+VEHICLE = "paper"                        # the paper's ideal vehicle (config/vehicles/paper.toml)
+
+
 def case_vehicle(case: Case):
-    """The default vehicle with the case's linear drag."""
-    vehicle = load_vehicle("default")
+    """The paper's ideal vehicle with the case's linear drag."""
+    vehicle = load_vehicle(VEHICLE)
     return dataclasses.replace(vehicle, aero=dataclasses.replace(vehicle.aero, linear_drag=case.drag))
 
 

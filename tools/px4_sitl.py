@@ -55,6 +55,9 @@ def missing_reason() -> str:
             f"looked for {os.environ.get(ENV_VAR) or DEFAULT_SCRIPT})")
 
 
+SHARED_ONBOARD_REMOTE = 14549
+
+
 def instance_ports(instance: int) -> dict[str, int]:
     """PX4's UDP ports of SITL instance ``instance`` (px4-rc.mavlink, SIH display).
 
@@ -228,7 +231,8 @@ def geodetic_to_ned(lat_deg, lon_deg, alt_m, lat0_deg: float, lon0_deg: float, a
 @dataclass
 class TruthTrace:
     """SIH's ground truth as arrays: wall time of receipt [unix s], NED position [m] relative to the
-    first sample, NED velocity [m/s], attitude quaternion w-x-y-z (body FRD -> NED), body rates [rad/s]."""
+    first sample, NED velocity [m/s], attitude quaternion w-x-y-z (body FRD -> NED), body rates [rad/s],
+    and the message's own ``time_usec`` (0 from PX4; the mock's simulation time)."""
 
     time: np.ndarray
     position: np.ndarray
@@ -236,6 +240,7 @@ class TruthTrace:
     q: np.ndarray
     omega: np.ndarray
     origin: tuple[float, float, float]
+    time_usec: np.ndarray = None
 
     def __len__(self) -> int:
         return self.time.size
@@ -244,7 +249,8 @@ class TruthTrace:
 class TruthSample(NamedTuple):
     """One HIL_STATE_QUATERNION of SIH: wall time of receipt [unix s], WGS-84 latitude and longitude
     [deg] (1e-7 deg resolution: 1.1 cm north), altitude [m AMSL], NED velocity [m/s] (1 cm/s
-    resolution), attitude quaternion w-x-y-z (body FRD -> NED), body rates [rad/s]."""
+    resolution), attitude quaternion w-x-y-z (body FRD -> NED), body rates [rad/s], and the message's
+    own ``time_usec`` (0 from PX4; the mock's simulation time)."""
 
     time: float
     lat: float
@@ -260,6 +266,7 @@ class TruthSample(NamedTuple):
     p: float
     q: float
     r: float
+    time_usec: float
 
 
 class _SocketWriter:
@@ -294,6 +301,7 @@ class TruthRecorder:
             raise ValueError("rate_hz needs the Px4Sitl (its system id and display port), not a port number")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
+        self.port = self.sock.getsockname()[1]       # the bound port (port 0 picks a free one)
         self.sock.settimeout(0.05)
         self.on_sample = on_sample
         self.callback_errors = 0
@@ -359,7 +367,7 @@ class TruthRecorder:
                 if msg_id == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
                     sample = TruthSample(now, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 1e-2,
                                          msg.vy * 1e-2, msg.vz * 1e-2, *msg.attitude_quaternion, msg.rollspeed,
-                                         msg.pitchspeed, msg.yawspeed)
+                                         msg.pitchspeed, msg.yawspeed, msg.time_usec)
                     self._rows.append(sample)
                     if self.on_sample is not None:
                         try:
@@ -373,8 +381,8 @@ class TruthRecorder:
 
     def trace(self, origin: tuple[float, float, float] | None = None) -> TruthTrace:
         """Everything recorded so far; positions relative to ``origin`` (lat, lon, alt) or the first sample."""
-        rows = np.array(self._rows, dtype=float).reshape(-1, 14)
+        rows = np.array(self._rows, dtype=float).reshape(-1, 15)
         if origin is None:
             origin = tuple(rows[0, 1:4]) if len(rows) else (0.0, 0.0, 0.0)
         pos = geodetic_to_ned(rows[:, 1], rows[:, 2], rows[:, 3], *origin) if len(rows) else np.zeros((0, 3))
-        return TruthTrace(rows[:, 0], pos, rows[:, 4:7], rows[:, 7:11], rows[:, 11:14], origin)
+        return TruthTrace(rows[:, 0], pos, rows[:, 4:7], rows[:, 7:11], rows[:, 11:14], origin, rows[:, 14])

@@ -152,7 +152,8 @@ def summary_text(name: str, m: dict) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--mission", default="paper_takeoff_hover_land", help="mission file or name")
-    p.add_argument("--vehicle", default="default", help="vehicle file or preset name")
+    p.add_argument("--vehicle", default="paper",
+                   help="vehicle file or preset name (default: paper, the paper's ideal vehicle)")
     p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"))
     p.add_argument("--config", default=None,
                    help="controller gains on top of config/controller.toml (its tables replace single keys)")
