@@ -9,10 +9,11 @@ Bounds, from physics and the issue's goals (docs/results.md, "Real PX4"), never 
 - touch-down at <= 0.5 m/s by truth (the issue's goal), on the ground and disarmed at the end;
 - the MSMC: estimate-vs-reference RMS <= 0.5 x PX4's own position control on the same mission, and
   roll/pitch rate RMS (by estimate and by truth) <= PX4's own position control's, both the issue's
-  goals; a rate RMS from a ~20 s window of samples correlated over ~0.1 s has ~5 % scatter, so
-  the ranking allows 3 sigma (RATE_SCATTER);
-- no spectral peak that stands out: the roll + pitch rate PSD at its peak <= 10 x its octave
-  background (a line; a closed loop's smooth response gives 1-3);
+  goals; an RMS over a window of T s of rate samples correlated over ~0.1 s (PX4's rate loop) rests
+  on N = T / 0.1 s independent values and scatters by 1/sqrt(2N), so the ratio of two flights
+  is allowed 3 sigma, 1 + 3/sqrt(N) (rate_tolerance);
+- no spectral peak that stands out: the roll + pitch rate PSD at its peak <= 10 x the median of its
+  neighbouring bins (a line; a closed loop's smooth response gives 1-3);
 - truth and estimate share one clock: on the moving missions, the wall-clock shift that best matches
   them is within CLOCK_MATCH_S (both are stamped on receipt on one machine; a misalignment would be
   hundreds of ms), and after the arming alignment they stay within GPS_GRADE_M (the README's
@@ -46,7 +47,7 @@ pytestmark = pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_s
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
 TOUCHDOWN_MAX = 0.5          # m/s by truth, the issue's goal
 TRACKING_RATIO = 0.5         # MSMC estimate-vs-reference RMS / PX4's own position control's
-RATE_SCATTER = 1.15          # 3 sigma of an RMS over ~200 independent samples
+RATE_CORRELATION_S = 0.1     # s, correlation time of the rate signals (PX4's rate loop)
 PEAK_MAX = 10.0              # PSD peak / octave background
 GPS_GRADE_M = 1.0            # m, truth vs estimate RMS in flight
 CLOCK_MATCH_S = 0.15         # s, about four truth samples
@@ -75,6 +76,11 @@ FLIGHTS = {
 }
 MISSION_FLIGHTS = [k for k, s in FLIGHTS.items() if s.action is None]
 MPC_Z_VEL_MAX_DN = 1.5       # m/s, the fastest descent of any PX4 position-controlled mode
+
+
+def rate_tolerance(window_s: float) -> float:
+    """3 sigma of the ratio of two rate RMS values over ``window_s`` s each (module docstring)."""
+    return 1.0 + 3.0 / math.sqrt(window_s / RATE_CORRELATION_S)
 
 
 def assert_on_the_ground(height, velocity):
@@ -182,10 +188,12 @@ def test_msmc_tracks_at_half_px4_position_control(flights, mission):
 @pytest.mark.parametrize("mission", MISSIONS)
 def test_msmc_rates_at_most_px4_position_control(flights, mission, source):
     """The issue's goal: no more roll/pitch rate RMS than PX4's own position control (no limit cycle)."""
-    ours = flights[f"{mission}/msmc"].rate_figures().get(f"rate_rms_{source}", (math.inf, math.inf))
-    theirs = flights[f"{mission}/px4_position"].rate_figures()[f"rate_rms_{source}"]
+    msmc, px4 = flights[f"{mission}/msmc"].rate_figures(), flights[f"{mission}/px4_position"].rate_figures()
+    ours = msmc.get(f"rate_rms_{source}", (math.inf, math.inf))
+    theirs = px4[f"rate_rms_{source}"]
+    window = min(w[1] - w[0] for w in (msmc.get("window") or (0.0, 1e-3), px4["window"]))
     for axis, a, b in zip(("roll", "pitch"), ours, theirs):
-        assert a <= RATE_SCATTER * b, f"{axis} rate RMS by {source}: msmc {a:.3f} vs PX4 {b:.3f} rad/s"
+        assert a <= rate_tolerance(window) * b, f"{axis} rate RMS by {source}: msmc {a:.3f} vs PX4 {b:.3f} rad/s"
 
 
 @pytest.mark.parametrize("source", ["est", "truth"])

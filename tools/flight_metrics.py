@@ -38,6 +38,7 @@ from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, CONTROL_IN
 ARM_WINDOW_S = 1.0          # s before arming over which truth is matched to the estimate
 SPECTRUM_BAND_HZ = (0.5, 0.8)   # low edge [Hz] (above the missions' own 0.08-0.2 Hz), high edge x Nyquist
 SEGMENT_S = 2.56            # Welch segment length [s] (0.39 Hz resolution)
+NEIGHBOUR_BINS = 6          # bins either side of a spectral peak that make its background
 TOUCHDOWN_HEIGHT_M = 0.5    # truth heights below which the downward speed counts as touch-down speed
 ON_GROUND_M = 0.05          # truth height counted as on the ground [m]
 CONTACT_BAND_M = 0.15       # truth heights over which the speed at contact is taken [m]
@@ -190,9 +191,9 @@ class Spectrum:
 
 def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
     """Peak of the Welch PSD of roll + pitch rate (columns of ``rates``; resampled uniformly) in
-    SPECTRUM_BAND_HZ, and how much it stands out: its PSD over the median PSD of the octave on either
-    side (bins [f/2, 2f] apart from the peak's own three). A smooth closed-loop response gives 1-3; a
-    limit cycle (a line) gives far more."""
+    SPECTRUM_BAND_HZ, and how much it stands out: its PSD over the median PSD of its neighbourhood,
+    the bins 2 to NEIGHBOUR_BINS away on either side (0.8-2.3 Hz at 0.39 Hz resolution). A smooth
+    closed-loop response gives 1-3; a limit cycle (a line) gives far more."""
     from scipy.signal import welch
     if t.size < 16:
         return Spectrum(math.nan, math.nan)
@@ -208,7 +209,8 @@ def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
     if not band.size:
         return Spectrum(math.nan, math.nan)
     i = int(band[np.argmax(psd[band])])
-    near = np.nonzero((f >= f[i] / 2) & (f <= 2 * f[i]) & (np.abs(np.arange(f.size) - i) > 1))[0]
+    offset = np.abs(np.arange(f.size) - i)
+    near = np.nonzero((offset >= 2) & (offset <= NEIGHBOUR_BINS) & (f > 0))[0]
     background = float(np.median(psd[near])) if near.size else math.nan
     return Spectrum(float(f[i]), float(psd[i] / background) if background > 0 else math.nan)
 

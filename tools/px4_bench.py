@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import px4_sitl  # noqa: E402
 from flight_metrics import flight_figures, read_tlog  # noqa: E402
-from px4_flight import PLANNED_SETUPS, SETUPS, FlightSpec, fly_many, make_setup  # noqa: E402
+from px4_flight import PLANNED_SETUPS, SETUPS, FlightSpec, fly_many, load_flight, make_setup  # noqa: E402
 
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
 FLYERS = ("msmc", "cascade", "geometric", "px4_position")
@@ -88,7 +88,18 @@ def main(argv=None) -> int:
                    help="how PX4's estimator is fed (default gps: PX4's GPS-grade EKF2)")
     p.add_argument("--concurrency", type=int, default=6, help="PX4 instances flying at once (default 6)")
     p.add_argument("--repeat", type=int, default=1, help="flights per mission and flyer (default 1)")
+    p.add_argument("--reanalyse", action="store_true",
+                   help="fly nothing: recompute the figures of the flights already in DIR/flights")
     args = p.parse_args(argv)
+    out = Path(args.out)
+    command = "python tools/px4_bench.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if args.reanalyse:
+        dirs = sorted(d for d in (out / "flights").glob("*") if (d / "flight.json").is_file())
+        if not dirs:
+            print(f"px4_bench: error: no saved flights in {out / 'flights'}", file=sys.stderr)
+            return 2
+        flights = [load_flight(d) for d in dirs]
+        return report(out, flights, [0] * len(flights), command, wall=math.nan)
     if px4_sitl.px4_sitl_script() is None:
         print(f"px4_bench: error: {px4_sitl.missing_reason()}", file=sys.stderr)
         return 2
@@ -100,21 +111,24 @@ def main(argv=None) -> int:
     if not 1 <= args.concurrency <= 40 or not 1 <= args.repeat <= 20:
         print("px4_bench: error: --concurrency must be in [1, 40] and --repeat in [1, 20]", file=sys.stderr)
         return 2
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     specs = [FlightSpec(m, f, setup=args.setup) for _ in range(args.repeat) for m in args.missions
              for f in args.flyers]
     t0 = time.monotonic()
     flights = fly_many(specs, concurrency=args.concurrency, log_root=out / "flights")
-    wall = time.monotonic() - t0
-    rows = [flight_row(f, i // (len(args.missions) * len(args.flyers))) for i, f in enumerate(flights)]
-    command = "python tools/px4_bench.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    repeats = [i // (len(args.missions) * len(args.flyers)) for i in range(len(flights))]
+    return report(out, flights, repeats, command, time.monotonic() - t0)
+
+
+def report(out: Path, flights, repeats, command: str, wall: float) -> int:
+    """Write DIR/results.md and DIR/results.json for ``flights``; 0 if every companion ran to its end."""
+    rows = [flight_row(f, r) for f, r in zip(flights, repeats)]
     (out / "results.json").write_text(json.dumps({"rows": rows, "wall_s": wall, "command": command}, indent=1,
                                                  default=str))
     text = results_markdown(rows, command)
     (out / "results.md").write_text(text)
     print(text)
-    print(f"{len(flights)} flights in {wall:.0f} s; {out / 'results.md'}")
+    print(f"{len(flights)} flights" + (f" in {wall:.0f} s" if math.isfinite(wall) else "") + f"; {out / 'results.md'}")
     return 0 if all(f.returncode is not None for f in flights) else 1
 
 

@@ -18,6 +18,7 @@ runs what feeds the estimator during the flight (it may listen to SIH's truth th
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -253,10 +254,30 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
             if not keep_px4_workdir:
                 shutil.rmtree(px4.workdir, ignore_errors=True)
     flight.stdout = "".join(line for _, line in flight.lines)
-    _save(flight, log_dir)
     logs = sorted(log_dir.glob("*.tlog"))
     flight.log_path = logs[-1] if logs else None
     flight.wall_time = time.monotonic() - t0
+    _save(flight, log_dir)
+    return flight
+
+
+def load_flight(log_dir: str | Path) -> Px4Flight:
+    """A flight saved by ``fly_px4`` (its directory): spec, exit code, output, log, truth, PX4's log."""
+    log_dir = Path(log_dir)
+    meta = json.loads((log_dir / "flight.json").read_text())
+    spec = FlightSpec(meta["mission"], meta["controller"], meta["setup"], action=meta["action"])
+    lines = []
+    for raw in (log_dir / "companion.out").read_text().splitlines(keepends=True):
+        stamp, _, text = raw.partition(" ")
+        try:
+            lines.append((float(stamp), text))
+        except ValueError:
+            break
+    truth = load_truth(log_dir / "truth.npz") if (log_dir / "truth.npz").exists() else None
+    flight = Px4Flight(spec, meta["returncode"], "".join(t for _, t in lines), "",
+                       log_dir / meta["log"] if meta["log"] else None, truth, (log_dir / "px4.log").read_text(),
+                       meta["instance"], meta["wall_time"], lines, meta["action_time"], meta["exit_time"],
+                       error=meta["error"])
     return flight
 
 
@@ -264,6 +285,12 @@ def _save(flight: Px4Flight, log_dir: Path) -> None:
     """Keep what the flight left beside its .tlog: the companion's output, PX4's log, SIH's truth."""
     (log_dir / "companion.out").write_text("".join(f"{t:.6f} {line}" for t, line in flight.lines) + flight.stderr)
     (log_dir / "px4.log").write_text(flight.px4_log)
+    spec = flight.spec
+    (log_dir / "flight.json").write_text(json.dumps({
+        "mission": spec.mission, "controller": spec.controller, "setup": spec.setup, "action": spec.action,
+        "returncode": flight.returncode, "error": flight.error, "instance": flight.instance,
+        "action_time": flight.action_time, "exit_time": flight.exit_time, "wall_time": flight.wall_time,
+        "log": flight.log_path.name if flight.log_path else None}, indent=1))
     if flight.truth is not None:
         tr = flight.truth
         np.savez(log_dir / "truth.npz", time=tr.time, position=tr.position, velocity=tr.velocity, q=tr.q,
