@@ -78,6 +78,13 @@ MISSION_FLIGHTS = [k for k, s in FLIGHTS.items() if s.action is None]
 MPC_Z_VEL_MAX_DN = 1.5       # m/s, the fastest descent of any PX4 position-controlled mode
 
 
+def assert_flew_the_mission(*results) -> None:
+    """Figures of a flight that was aborted describe a part of the mission only: compare whole flights."""
+    for r in results:
+        assert r.flight.returncode == 0, "the flight did not complete; its figures are not the mission's\n" + \
+            r.describe()
+
+
 def rate_tolerance(window_s: float) -> float:
     """3 sigma of the ratio of two rate RMS values over ``window_s`` s each (module docstring)."""
     return 1.0 + 3.0 / math.sqrt(window_s / RATE_CORRELATION_S)
@@ -179,7 +186,7 @@ def test_msmc_tracks_at_half_px4_position_control(flights, mission):
     """The issue's goal: the MSMC's estimate-vs-reference RMS in the mission phase is at most half of PX4's
     own offboard position control on the same PX4."""
     msmc, px4 = flights[f"{mission}/msmc"], flights[f"{mission}/px4_position"]
-    assert px4.flight.returncode == 0, px4.describe()
+    assert_flew_the_mission(msmc, px4)
     ours, theirs = msmc.figures.get("est_vs_ref", math.inf), px4.figures["est_vs_ref"]
     assert ours <= TRACKING_RATIO * theirs, f"msmc {ours:.3f} m vs PX4 position control {theirs:.3f} m"
 
@@ -188,6 +195,7 @@ def test_msmc_tracks_at_half_px4_position_control(flights, mission):
 @pytest.mark.parametrize("mission", MISSIONS)
 def test_msmc_rates_at_most_px4_position_control(flights, mission, source):
     """The issue's goal: no more roll/pitch rate RMS than PX4's own position control (no limit cycle)."""
+    assert_flew_the_mission(flights[f"{mission}/msmc"], flights[f"{mission}/px4_position"])
     msmc, px4 = flights[f"{mission}/msmc"].rate_figures(), flights[f"{mission}/px4_position"].rate_figures()
     ours = msmc.get(f"rate_rms_{source}", (math.inf, math.inf))
     theirs = px4[f"rate_rms_{source}"]
