@@ -63,11 +63,16 @@ def landing_segments(start, ground_z: float, yaw: float, flight, duration: float
         crawl_start[2] = top
         fastest = 1.875 * (top - start[2]) / flight.land_speed
         segments.append(Line(start, crawl_start, max(duration or 0.0, fastest, 1.0), yaw, None, 5, phase="landing"))
-    speed = flight.land_crawl_speed
-    depth = max(ground_z + flight.land_crawl_depth - crawl_start[2], 0.0)
-    crawl_time = CRAWL_RAMP_S + max(depth - 0.5 * speed * CRAWL_RAMP_S, 0.0) / speed
-    segments.append(Crawl(crawl_start, DOWN, speed, crawl_time, CRAWL_RAMP_S, yaw, phase="landing"))
+    segments.append(crawl_segment(crawl_start, ground_z, yaw, flight))
     return segments
+
+
+def crawl_segment(start, ground_z: float, yaw: float, flight) -> Crawl:
+    """From rest at ``start`` down at ``flight.land_crawl_speed`` to ``land_crawl_depth`` below ``ground_z``."""
+    speed = flight.land_crawl_speed
+    depth = max(ground_z + flight.land_crawl_depth - float(start[2]), 0.0)
+    duration = CRAWL_RAMP_S + max(depth - 0.5 * speed * CRAWL_RAMP_S, 0.0) / speed
+    return Crawl(np.asarray(start, dtype=float), DOWN, speed, duration, CRAWL_RAMP_S, yaw, phase="landing")
 
 
 def mission_trajectory(mission: Mission, flight) -> Trajectory:
@@ -116,6 +121,7 @@ class FlightSequence:
         self._abort_wait_disarm = False
         self._abort_deadline = math.inf
         self._contact_since: float | None = None
+        self._crawl_anchored = False
         self._crawl_thrust = math.nan
         self._thrust_avg = math.nan
         self._last_crawl_t = math.nan
@@ -219,6 +225,7 @@ class FlightSequence:
         self.trajectory = Trajectory(landing_segments(self.state.position, self.ground_z, yaw, self.cfg.flight))
         self.t0 = self.t_last
         self._contact_since = None
+        self._crawl_anchored = False
         self._crawl_thrust = self._thrust_avg = self._last_crawl_t = math.nan
         if self.phase != "landing":
             self._set_phase("landing", actions, "landing")
@@ -344,26 +351,41 @@ class FlightSequence:
         if ref_phase in FLYING and ref_phase != self.phase:
             self._set_phase(ref_phase, actions, ref_phase)
         if self.phase == "landing":
+            self._anchor_crawl(t, state)
             if self._touched_down(t, state):
                 self._set_phase("landed", actions, "landed")
-            elif tm > self.trajectory.duration + 10.0:
-                self._abort_to_px4("LAND", "touch-down not detected", now, actions, wait_disarm=True)
+
+    def _anchor_crawl(self, t: float, state: VehicleState) -> None:
+        """When the crawl begins, start it afresh where the vehicle is if it lags behind: a controller
+        catching up with a reference that runs away would meet the ground faster than the crawl speed."""
+        tm = self.mission_time(t)
+        seg = self.trajectory.segments[self.trajectory.segment_index(tm)]
+        if self._crawl_anchored or not isinstance(getattr(seg, "inner", seg), Crawl):
+            return
+        self._crawl_anchored = True
+        ref = self.trajectory.sample(tm)
+        start = ref.position.copy()
+        start[2] = min(start[2], float(state.position[2]))          # NED: the higher of the two
+        self.trajectory = Trajectory([crawl_segment(start, self.ground_z, ref.yaw, self.cfg.flight)])
+        self.t0 = t
 
     def _touched_down(self, t: float, state: VehicleState) -> bool:
         """Touch-down: PX4's land detector says ON_GROUND, or PX4's ground-contact test done here: the
         vehicle no longer follows the crawl (the crawling reference is ``touchdown_lag`` below the estimate)
-        although the thrust has dropped to ``touchdown_thrust`` of what the crawl needed, for
+        although the thrust has dropped to ``touchdown_thrust`` of what the descent needed while the vehicle
+        followed it, for
         ``touchdown_time`` s. Not the estimated vertical speed: a GPS-grade EKF's vz can be 0.3 m/s off
         near the ground, which also lets a vehicle hover while its estimate sinks; the thrust tells the
-        two apart (the ground carries the weight)."""
+        two apart (the ground carries the weight). Or the crawl has reached ``land_crawl_depth``: a
+        controller fooled by such a vz can also sit on the ground at hover thrust, keeping up with its
+        sinking estimate; the thrust cut then probes the ground, and a fall resumes the descent."""
         fl = self.cfg.flight
         if self.status.landed_state == LANDED_STATE_ON_GROUND:
             return True
-        ref = self.trajectory.sample(self.mission_time(t))
-        if ref.position[2] < self.ground_z - fl.land_crawl_height - 1e-6:    # not crawling yet
-            self._crawl_thrust = self._thrust_avg = math.nan
-            self._contact_since = None
-            return False
+        tm = self.mission_time(t)
+        if tm >= self.trajectory.duration + fl.touchdown_time:
+            return True
+        ref = self.trajectory.sample(tm)
         lag = ref.position[2] - state.position[2]
         thrust = self.thrust
         if math.isfinite(thrust):
@@ -371,11 +393,14 @@ class FlightSequence:
             a = min(dt / max(fl.touchdown_time, 1e-3), 1.0)
             self._thrust_avg = thrust if not math.isfinite(self._thrust_avg) else self._thrust_avg + a * (
                 thrust - self._thrust_avg)
-            if lag < 0.5 * fl.touchdown_lag:                    # following the crawl: what it needs
+            if abs(lag) < 0.5 * fl.touchdown_lag:               # following the descent: what it needs
                 self._crawl_thrust = self._thrust_avg
         self._last_crawl_t = t
-        unloaded = (not math.isfinite(self._crawl_thrust) or not math.isfinite(self._thrust_avg)
-                    or self._thrust_avg <= fl.touchdown_thrust * self._crawl_thrust)
+        if ref.position[2] < self.ground_z - fl.land_crawl_height - 1e-6:    # not crawling yet
+            self._contact_since = None
+            return False
+        unloaded = (math.isfinite(self._crawl_thrust) and math.isfinite(self._thrust_avg)
+                    and self._thrust_avg <= fl.touchdown_thrust * self._crawl_thrust)
         if lag >= fl.touchdown_lag and unloaded:
             if self._contact_since is None:
                 self._contact_since = t

@@ -102,7 +102,7 @@ class Flight:
     low_altitude: float = param(1.0, 0.0, 100.0, doc="below this height a stale link commands Land, not Hold, m")
     touchdown_lag: float = param(0.2, 0.01, 2.0, doc="how far the crawling reference must get below the "
                                                     "vehicle's estimate to count as ground contact, m")
-    touchdown_thrust: float = param(0.8, 0.1, 1.0, doc="share of the crawl's thrust below which the lagging "
+    touchdown_thrust: float = param(0.8, 0.1, 1.0, doc="share of the descent's thrust below which the lagging "
                                                       "vehicle counts as carried by the ground")
     touchdown_time: float = param(0.33, 0.0, 5.0, doc="how long lag and low thrust must hold (PX4: "
                                                      "LNDMC_TRIG_TIME / 3), s of autopilot time")

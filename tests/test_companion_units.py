@@ -19,6 +19,7 @@ from companion.state import VehicleState
 from companion.system import (AutopilotStatus, CommandSender, Telemetry, TimeSync, decode_px4_mode,
                               px4_custom_mode)
 from companion.thrust_model import ThrustModel
+from companion.trajectory import Crawl
 from companion.link import mavlink
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -308,6 +309,24 @@ def test_touchdown_on_contact_wherever_the_ground_is(ground_bias):
     assert sim.events()[-2:] == ["landed", "disarmed"]
 
 
+def test_crawl_starts_where_a_lagging_vehicle_is():
+    """A vehicle 0.3 m behind the descent when the crawl begins: the crawl starts at the vehicle, so the
+    controller need not catch up (faster than the crawl) towards the ground."""
+    sim = Sim()
+    sim.fly_to("landing")
+    flight = sim.cfg.flight
+    while sim.seq.reference(sim.t).position[2] < sim.seq.ground_z - flight.land_crawl_height - 0.05:
+        sim.step()
+    sim.follow = False
+    sim.pos[2] -= 0.3                                # the vehicle lags 0.3 m above the reference
+    sim.vel[:] = 0.0
+    while not isinstance(sim.seq.trajectory.segments[0], Crawl):
+        sim.step()
+    crawl = sim.seq.trajectory.segments[0]
+    assert crawl.start[2] == pytest.approx(sim.pos[2]) and crawl.speed == flight.land_crawl_speed
+    assert sim.seq.reference(sim.t).position[2] == pytest.approx(sim.pos[2], abs=0.01)
+
+
 def test_px4_land_detector_ends_the_descent():
     sim = Sim()
     sim.fly_to("landing")
@@ -366,14 +385,19 @@ def test_false_contact_in_the_air_resumes_then_hands_over_to_px4_land():
     assert sim.seq.phase == "aborting" and [a.value for a in sim.actions if a.kind == "command"][-1] == "land"
 
 
-def test_touchdown_missing_hands_over_to_px4_land():
+def test_ground_far_below_the_crawl_is_probed_then_handed_to_px4_land():
+    """The real ground 3 m below the estimated one: at the end of the crawl the thrust cut probes for the
+    ground, the vehicle falls, the descent resumes; after repeated false contacts PX4 Land takes over."""
     sim = Sim()
     sim.fly_to("mission")
-    sim.ground += 3.0                              # the ground is far below where the crawl ends
-    while sim.seq.phase != "aborting" and sim.seq.exit_code is None:
+    sim.ground += 3.0
+    while sim.seq.phase not in ("aborting", "done"):
         sim.step()
-    assert sim.seq.phase == "aborting" and sim.seq.reason == "touch-down not detected"
+        if sim.seq.phase == "landed" and sim.pos[2] < sim.ground:
+            sim.vel[2] = 1.0                          # no ground under the cut: it falls
+    assert sim.seq.phase == "aborting" and sim.seq.reason.startswith("touch-down not confirmed")
     assert sim.status.mode == "AUTO.LAND"
+    assert sum("not on the ground" in a.value for a in sim.actions if a.kind == "say") == 2
 
 
 def test_override_yields_and_exits_1():
