@@ -359,15 +359,17 @@ class FlightSequence:
         """When the crawl begins, start it afresh where the vehicle is if it lags behind: a controller
         catching up with a reference that runs away would meet the ground faster than the crawl speed."""
         tm = self.mission_time(t)
-        seg = self.trajectory.segments[self.trajectory.segment_index(tm)]
+        i = self.trajectory.segment_index(tm)
+        seg = self.trajectory.segments[i]
         if self._crawl_anchored or not isinstance(getattr(seg, "inner", seg), Crawl):
             return
         self._crawl_anchored = True
         ref = self.trajectory.sample(tm)
         start = ref.position.copy()
         start[2] = min(start[2], float(state.position[2]))          # NED: the higher of the two
-        self.trajectory = Trajectory([crawl_segment(start, self.ground_z, ref.yaw, self.cfg.flight)])
-        self.t0 = t
+        # Same clock: the new crawl takes the old one's place (it began at most one sample ago, at rest).
+        self.trajectory = Trajectory(self.trajectory.segments[:i] + [
+            crawl_segment(start, self.ground_z, ref.yaw, self.cfg.flight)])
 
     def _touched_down(self, t: float, state: VehicleState) -> bool:
         """Touch-down: PX4's land detector says ON_GROUND, or PX4's ground-contact test done here: the

@@ -320,9 +320,12 @@ def test_crawl_starts_where_a_lagging_vehicle_is():
     sim.follow = False
     sim.pos[2] -= 0.3                                # the vehicle lags 0.3 m above the reference
     sim.vel[:] = 0.0
-    while not isinstance(sim.seq.trajectory.segments[0], Crawl):
+    for _ in range(1000):
+        if isinstance(sim.seq.trajectory.segments[-1], Crawl):
+            break
         sim.step()
-    crawl = sim.seq.trajectory.segments[0]
+    crawl = sim.seq.trajectory.segments[-1]
+    assert isinstance(crawl, Crawl), "the crawl was not started afresh"
     assert crawl.start[2] == pytest.approx(sim.pos[2]) and crawl.speed == flight.land_crawl_speed
     assert sim.seq.reference(sim.t).position[2] == pytest.approx(sim.pos[2], abs=0.01)
 
