@@ -26,7 +26,7 @@ def test_unknown_mission_and_vehicle_names_list_the_shipped_ones():
     assert "no mission named 'no_such_mission'" in str(err.value)
     for name in ("circle", "figure8", "paper_stabilize", "paper_takeoff_hover_land", "waypoints"):
         assert name in str(err.value)
-    with pytest.raises(ConfigError, match="no vehicle named 'tank'.*default, sih"):
+    with pytest.raises(ConfigError, match="no vehicle named 'tank'.*default, paper"):
         load_vehicle("tank")
 
 
