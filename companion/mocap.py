@@ -34,6 +34,7 @@ from companion import config
 from companion.config import ConfigError, param
 from companion.mrp import dcm_to_quat, quat_multiply, quat_to_dcm
 from companion.px4_params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamValue
+from companion.system import is_autopilot_heartbeat
 
 DEFAULT_PATH = config.CONFIG_DIR / "mocap.toml"
 MAV_FRAME_LOCAL_NED = 1
@@ -315,6 +316,22 @@ class MocapBridge:
         return (f"poses received {self.received}, sent {self.sent}, decimated {self.decimated}, "
                 f"rejected {rejected}{' ' + str(self.rejected) if rejected else ''}"
                 + (f", send errors {self.send_errors}" if self.send_errors else ""))
+
+
+def wait_for_autopilot(link, timeout: float, period: float = 1.0) -> int | None:
+    """System id of the first autopilot heartbeat on ``link`` (a ``MavLink``) within ``timeout`` s,
+    sending ours every ``period`` s meanwhile (a UDP link of PX4 answers its first sender)."""
+    deadline = time.monotonic() + timeout
+    next_hb = 0.0
+    while time.monotonic() < deadline:
+        if time.monotonic() >= next_hb:
+            link.send_heartbeat()
+            next_hb = time.monotonic() + period
+        link.wait(0.05)
+        for msg in link.receive():
+            if is_autopilot_heartbeat(msg):
+                return msg.get_srcSystem()
+    return None
 
 
 class UdpPoseSource:

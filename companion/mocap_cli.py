@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                        ("run", "forward poses to PX4 as ODOMETRY until interrupted")):
         s = sub.add_parser(name, help=text, description=text)
         s.add_argument("--connect", required=True, metavar="URL", help="pymavlink connection string of the "
-                       "bridge's own PX4 link (udpout:HOST:PORT, /dev/ttyUSB1, ...)")
+                       "bridge's own PX4 link: /dev/ttyUSB1, or udpin:HOST:PORT on the port PX4 sends that "
+                       "link to (PX4 answers only a UDP link's first sender)")
         s.add_argument("--baud", type=int, default=921600, help="serial baud rate (default 921600)")
         s.add_argument("--config", default=None, metavar="FILE", help="mocap TOML (default config/mocap.toml)")
         s.add_argument("--sysid", type=_sysid, default=None, help="the vehicle's system id (default: from its "
@@ -72,21 +73,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _wait_vehicle(link, timeout: float = 10.0) -> int | None:
-    """The system id of the first autopilot heartbeat (component 1), sending ours meanwhile."""
-    deadline = time.monotonic() + timeout
-    next_hb = 0.0
-    while time.monotonic() < deadline:
-        if time.monotonic() >= next_hb:
-            link.send_heartbeat()
-            next_hb = time.monotonic() + 1.0
-        link.wait(0.05)
-        for msg in link.receive():
-            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.autopilot != 8:
-                return msg.get_srcSystem()
-    return None
-
-
 def _reboot(link, timeout: float = 2.0) -> int | None:
     """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (autopilot reboot); the MAV_RESULT of its ack, None without one."""
     link.send_command_long(MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, (1.0,))
@@ -101,12 +87,12 @@ def _reboot(link, timeout: float = 2.0) -> int | None:
 
 def _params(args, cfg) -> int:
     from companion.link import MavLink
-    from companion.mocap import ekf2_parameters
+    from companion.mocap import ekf2_parameters, wait_for_autopilot
     from companion.px4_params import ParamClient, ParamError
 
     link = MavLink(args.connect, 255, 190, args.baud)
     try:
-        sysid = args.sysid or _wait_vehicle(link)
+        sysid = args.sysid or wait_for_autopilot(link, 10.0)
         if sysid is None:
             print(f"mocap-bridge: no autopilot heartbeat on {args.connect} within 10 s", file=sys.stderr)
             return EXIT_FAILED
@@ -142,7 +128,8 @@ def _params(args, cfg) -> int:
 
 def _run(args, cfg) -> int:
     from companion.link import MavLink
-    from companion.mocap import MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, MocapBridge, UdpPoseSource
+    from companion.mocap import (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, MocapBridge, UdpPoseSource,
+                                 wait_for_autopilot)
 
     link = MavLink(args.connect, args.sysid or 1, MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, args.baud)
     lock = threading.Lock()
@@ -157,7 +144,7 @@ def _run(args, cfg) -> int:
     source = None
     bridge = MocapBridge(send, cfg)
     try:
-        sysid = args.sysid or _wait_vehicle(link)
+        sysid = args.sysid or wait_for_autopilot(link, 10.0)
         if sysid is None:
             print(f"mocap-bridge: no autopilot heartbeat on {args.connect} within 10 s", file=sys.stderr)
             return EXIT_FAILED

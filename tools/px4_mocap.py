@@ -10,7 +10,7 @@
     python tools/px4_mocap.py --mission circle --controller cascade [--config OVERLAY] [--noise 0.005 0.5]
 
 ``mocap_setup`` writes ``[ekf2]`` of config/mocap.toml with PARAM_SET on PX4's onboard payload
-link (14280+N, which nothing else here uses), waits for PX4's autosave of ``parameters.bson``,
+link (14280+N -> 14030+N, which nothing else here uses), waits for PX4's autosave of ``parameters.bson``,
 reboots PX4 in its workdir (``Px4Sitl.restart``), reads every parameter back, then forwards
 SIH's truth (HIL_STATE_QUATERNION, raised to 100 Hz) as ODOMETRY to PX4's SIH display link
 (19450+N). That link has no MAVLink forwarding, so the poses do not flood the companion's
@@ -44,7 +44,7 @@ from companion.flight import PHASE_CODES  # noqa: E402
 from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, CONTROL_INDEX  # noqa: E402
 from companion.link import MavLink  # noqa: E402
 from companion.mocap import (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, MocapBridge, MocapConfig, Pose,  # noqa: E402
-                             ekf2_parameters, load_mocap_config, with_bridge)
+                             ekf2_parameters, load_mocap_config, wait_for_autopilot, with_bridge)
 from companion.px4_params import ParamClient, ParamValue  # noqa: E402
 from px4_sitl import Px4Sitl, TruthRecorder, TruthSample, geodetic_to_ned, start_px4  # noqa: E402
 
@@ -57,20 +57,18 @@ EKF_AGREEMENT_M = 0.05
 
 
 def open_payload_link(px4: Px4Sitl, timeout: float = 10.0) -> MavLink:
-    """A MavLink on PX4's onboard payload link, aimed at the autopilot, once PX4's heartbeat is heard."""
-    link = MavLink(f"udpout:127.0.0.1:{px4.ports['payload_local']}", GCS_SYSID, GCS_COMPID)
+    """A MavLink on PX4's onboard payload link, aimed at the autopilot, once PX4's heartbeat is heard.
+
+    It binds the port PX4 sends that link to (14030+N), so PX4's latch onto its first sender
+    always lands on the same port, and the link can be opened again.
+    """
+    link = MavLink(f"udpin:127.0.0.1:{px4.ports['payload_remote']}", GCS_SYSID, GCS_COMPID)
     link.set_target(px4.sysid, 1)
-    deadline = time.monotonic() + timeout
-    next_hb = 0.0
-    while time.monotonic() < deadline:
-        if time.monotonic() >= next_hb:
-            link.send_heartbeat()
-            next_hb = time.monotonic() + 0.5
-        link.wait(0.05)
-        if any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 for m in link.receive()):
-            return link
-    link.close()
-    raise RuntimeError(f"no PX4 heartbeat on the payload link (port {px4.ports['payload_local']}) within {timeout:g} s")
+    if wait_for_autopilot(link, timeout, period=0.5) is None:
+        link.close()
+        raise RuntimeError(f"no PX4 heartbeat on the payload link (port {px4.ports['payload_local']}) "
+                           f"within {timeout:g} s")
+    return link
 
 
 def _wait_autosave(path: Path, before: int | None, timeout: float = AUTOSAVE_TIMEOUT_S) -> None:
@@ -91,10 +89,9 @@ def _wait_autosave(path: Path, before: int | None, timeout: float = AUTOSAVE_TIM
 def configure_ekf2(px4: Px4Sitl, params: dict[str, ParamValue]) -> tuple[MavLink, bool]:
     """Write ``params``, wait for the autosave, reboot PX4 in its workdir, verify by reading back.
 
-    Returns the payload link (still open: PX4 sends that link's traffic to the first socket it
-    hears from after boot, so a new socket would hear nothing) and whether PX4 was rebooted
-    (not when every value was in place already). Raises RuntimeError naming the parameters that
-    do not read back as written.
+    Returns the payload link (still open, for the session's monitoring) and whether PX4 was
+    rebooted (not when every value was in place already). Raises RuntimeError naming the
+    parameters that do not read back as written.
     """
     link = open_payload_link(px4)
     try:

@@ -62,7 +62,7 @@ def instance_ports(instance: int) -> dict[str, int]:
     every instance above 9 (px4-rc.mavlink), so above 9 only a client that talks first gets it.
     """
     return {"onboard_local": 14580 + instance, "onboard_remote": 14540 + instance if instance <= 9 else 14549,
-            "gcs_local": 18570 + instance, "payload_local": 14280 + instance,
+            "gcs_local": 18570 + instance, "payload_local": 14280 + instance, "payload_remote": 14030 + instance,
             "display_local": 19450 + instance, "display_remote": 19410 + instance}
 
 
