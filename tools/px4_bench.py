@@ -11,7 +11,8 @@ truth vs reference and truth vs estimate (RMS of the position error norm), roll/
 truth and by estimate, the frequency of the rate spectrum's peak and how much it stands out, and the
 touch-down speed by truth (tools/flight_metrics.py; alignment in docs/results.md). Writes
 DIR/results.md, DIR/results.json and, per flight, the .tlog, SIH's truth (truth.npz), the companion's
-output and PX4's log. ``--setup`` says how PX4's estimator is fed (tools/px4_flight.SETUPS: "gps").
+output and PX4's log. ``--setup`` says how PX4's estimator is fed (tools/px4_flight.SETUPS): "gps" is PX4's GPS-grade EKF2,
+"mocap" the indoor setup of tools/px4_mocap.py (external vision; the flights fly config/companion_mocap.toml).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 from companion.tools import px4_sitl  # noqa: E402
 from companion.tools.flight_metrics import flight_figures, read_tlog  # noqa: E402
-from companion.tools.px4_flight import PLANNED_SETUPS, SETUPS, FlightSpec, fly_many, load_flight, make_setup  # noqa: E402
+from companion.tools.px4_flight import SETUPS, FlightSpec, fly_many, load_flight, make_setup  # noqa: E402
 
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
 FLYERS = ("msmc", "cascade", "geometric", "px4_position")
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="directory for results.md, results.json and the flights")
     p.add_argument("--missions", nargs="+", default=list(MISSIONS), choices=MISSIONS)
     p.add_argument("--flyers", nargs="+", default=list(FLYERS), choices=FLYERS)
-    p.add_argument("--setup", default="gps", choices=sorted(set(SETUPS) | set(PLANNED_SETUPS)),
+    p.add_argument("--setup", default="gps", choices=sorted(SETUPS),
                    help="how PX4's estimator is fed (default gps: PX4's GPS-grade EKF2)")
     p.add_argument("--concurrency", type=int, default=6, help="PX4 instances flying at once (default 6)")
     p.add_argument("--repeat", type=int, default=1, help="flights per mission and flyer (default 1)")

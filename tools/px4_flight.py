@@ -48,9 +48,14 @@ MSG_HEARTBEAT = 0
 
 # -- setups --------------------------------------------------------------------------------------
 class Setup:
-    """How PX4's estimator is fed during a flight; the base class is PX4's default (GPS-grade EKF2)."""
+    """How PX4's estimator is fed during a flight; the base class is PX4's default (GPS-grade EKF2).
+
+    ``truth_rate_hz``: the rate to ask SIH's truth at (None: PX4's 25 Hz); ``companion_config``: the
+    companion's --config for flights in the setup that name none (None: config/companion.toml)."""
 
     name = "gps"
+    truth_rate_hz: float | None = None
+    companion_config = None
 
     def prepare(self, px4: Px4Sitl) -> Px4Sitl:
         """Configure the freshly booted PX4 (parameters, reboot); returns the PX4 to fly."""
@@ -67,16 +72,17 @@ class GpsSetup(Setup):
     """PX4 SIH as it boots: EKF2 on simulated IMU, baro, magnetometer and GPS (20-40 cm from truth)."""
 
 
-SETUPS: dict[str, type[Setup]] = {"gps": GpsSetup}
-PLANNED_SETUPS = {"mocap": "the mocap-grade setup (external-vision ODOMETRY to EKF2) is built on branch mocap; "
-                           "register it in tools/px4_flight.SETUPS"}
+def _mocap_setup() -> Setup:
+    from companion.tools.px4_mocap import MocapSetup      # it builds on this module
+    return MocapSetup()
+
+
+SETUPS = {"gps": GpsSetup, "mocap": _mocap_setup}
 
 
 def make_setup(name: str) -> Setup:
     if name in SETUPS:
         return SETUPS[name]()
-    if name in PLANNED_SETUPS:
-        raise ValueError(f"setup {name!r} is not available here: {PLANNED_SETUPS[name]}")
     raise ValueError(f"setup must be one of {', '.join(SETUPS)}, got {name!r}")
 
 
@@ -195,9 +201,11 @@ class Px4Flight:
         return next((t for t, line in self.lines if needle in line), None)
 
 
-def _companion_command(spec: FlightSpec, px4: Px4Sitl, log_dir: Path) -> list[str]:
+def _companion_command(spec: FlightSpec, px4: Px4Sitl, log_dir: Path, setup: Setup) -> list[str]:
+    config = [] if "--config" in spec.companion_args or setup.companion_config is None else \
+        ["--config", str(setup.companion_config)]
     return [sys.executable, "-m", "companion.cli", "--connect", px4.connect, "--yes", "--mission", spec.mission,
-            "--controller", spec.controller, "--log-dir", str(log_dir), *spec.companion_args]
+            "--controller", spec.controller, "--log-dir", str(log_dir), *config, *spec.companion_args]
 
 
 def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: bool = False) -> Px4Flight:
@@ -214,12 +222,12 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
         px4 = start_px4()
         flight.instance = px4.instance
         px4 = setup.prepare(px4)
-        truth = TruthRecorder(px4)
+        truth = TruthRecorder(px4, rate_hz=setup.truth_rate_hz)
         truth.start()
         setup.start(px4, truth)
         if spec.gcs or spec.action is not None:
             gcs = Gcs(px4, sticks=spec.action == "gcs_posctl")
-        proc = subprocess.Popen(_companion_command(spec, px4, log_dir), cwd=REPO, stdout=subprocess.PIPE,
+        proc = subprocess.Popen(_companion_command(spec, px4, log_dir, setup), cwd=REPO, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
         reader = threading.Thread(target=_read_lines, args=(proc, flight, gcs), daemon=True)
         reader.start()

@@ -44,6 +44,8 @@ from companion.link import MavLink  # noqa: E402
 from companion.mocap import (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, MocapBridge, MocapConfig, Pose,  # noqa: E402
                              ekf2_parameters, load_mocap_config, wait_for_autopilot, with_bridge)
 from companion.px4_params import ParamClient, ParamValue  # noqa: E402
+from companion.config import CONFIG_DIR  # noqa: E402
+from companion.tools.px4_flight import Setup  # noqa: E402
 from companion.tools.px4_sitl import Px4Sitl, TruthRecorder, TruthSample, geodetic_to_ned, start_px4  # noqa: E402
 
 GCS_SYSID, GCS_COMPID = 255, 190
@@ -164,13 +166,66 @@ class MocapSession:
         raise RuntimeError(f"EKF2 did not take the external pose within {timeout:g} s (offset {offset:.3f} m; "
                            f"bridge: {self.bridge.summary()})")
 
-    def close(self) -> None:
+    def close(self, stop_truth: bool = True) -> None:
         if self.bridge is not None:
             self.bridge.stop()
-        self.truth.stop()
+        if stop_truth:
+            self.truth.stop()
+        self.truth.on_sample = None
         for link in (self.link, self.monitor):
             if link is not None:
                 link.close()
+
+
+class MocapSetup(Setup):
+    """The indoor setup as a ``tools/px4_flight`` setup (``--setup mocap`` of tools/px4_bench.py):
+    ``prepare`` writes EKF2's parameters and reboots PX4, ``start`` feeds SIH's truth from the flight's
+    recorder (asked for ``truth_rate_hz``) through the bridge and waits until EKF2 has taken it.
+    Flights in it fly config/companion_mocap.toml unless their arguments name a --config."""
+
+    name = "mocap"
+    truth_rate_hz = TRUTH_RATE_HZ
+    companion_config = CONFIG_DIR / "companion_mocap.toml"
+
+    def __init__(self, noise: tuple[float, float] | None = None, delay: float | None = None,
+                 rate: float | None = None, config: str | Path | None = None, wait: bool = True):
+        cfg = load_mocap_config(config)
+        changes = {}
+        if noise is not None:
+            changes.update(position_noise_m=float(noise[0]), attitude_noise_deg=float(noise[1]))
+        if delay is not None:
+            changes["delay_s"] = float(delay)
+        if rate is not None:
+            changes["rate_hz"] = float(rate)
+        self.cfg = with_bridge(cfg, **changes)
+        self.truth_rate_hz = min(max(TRUTH_RATE_HZ, self.cfg.bridge.rate_hz), 250.0)
+        self.wait = wait
+        self.session: MocapSession | None = None
+        self._monitor: MavLink | None = None
+        self._rebooted = False
+
+    def prepare(self, px4: Px4Sitl) -> Px4Sitl:
+        self._monitor, self._rebooted = configure_ekf2(px4, ekf2_parameters(self.cfg))
+        return px4
+
+    def start(self, px4: Px4Sitl, truth: TruthRecorder) -> None:
+        session = MocapSession(px4, self.cfg, ekf2_parameters(self.cfg), truth, self._monitor, self._rebooted)
+        self.session = session
+        if not truth.wait_rate(5.0):
+            raise RuntimeError(f"PX4 did not accept the truth rate on the display link (result {truth.rate_result})")
+        session.link = MavLink(f"udpout:127.0.0.1:{px4.ports['display_local']}", px4.sysid,
+                               MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
+        session.bridge = MocapBridge(session.link.send_odometry, self.cfg)
+        session.bridge.start()
+        truth.on_sample = session.on_truth
+        if self.wait:
+            session.wait_ekf()
+
+    def stop(self) -> None:
+        if self.session is not None:
+            self.session.close(stop_truth=False)
+        elif self._monitor is not None:
+            self._monitor.close()
 
 
 @contextmanager
@@ -183,37 +238,18 @@ def mocap_setup(px4: Px4Sitl, noise: tuple[float, float] | None = None, delay: f
     the delay. Yields a ``MocapSession``; the bridge and the recorder stop when the block ends,
     PX4 keeps running with the new parameters.
     """
-    cfg = load_mocap_config(config)
-    changes = {}
-    if noise is not None:
-        changes.update(position_noise_m=float(noise[0]), attitude_noise_deg=float(noise[1]))
-    if delay is not None:
-        changes["delay_s"] = float(delay)
-    if rate is not None:
-        changes["rate_hz"] = float(rate)
-    cfg = with_bridge(cfg, **changes)
-    params = ekf2_parameters(cfg)
-    monitor, rebooted = configure_ekf2(px4, params)
+    setup = MocapSetup(noise, delay, rate, config, wait)
+    px4 = setup.prepare(px4)
+    truth = None
     try:
-        truth = TruthRecorder(px4, rate_hz=min(max(TRUTH_RATE_HZ, cfg.bridge.rate_hz), 250.0))
-    except BaseException:
-        monitor.close()
-        raise
-    session = MocapSession(px4, cfg, params, truth, monitor, rebooted)
-    try:
+        truth = TruthRecorder(px4, rate_hz=setup.truth_rate_hz)
         truth.start()
-        if not truth.wait_rate(5.0):
-            raise RuntimeError(f"PX4 did not accept the truth rate on the display link (result {truth.rate_result})")
-        session.link = MavLink(f"udpout:127.0.0.1:{px4.ports['display_local']}", px4.sysid,
-                               MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
-        session.bridge = MocapBridge(session.link.send_odometry, cfg)
-        session.bridge.start()
-        truth.on_sample = session.on_truth
-        if wait:
-            session.wait_ekf()
-        yield session
+        setup.start(px4, truth)
+        yield setup.session
     finally:
-        session.close()
+        setup.stop()
+        if truth is not None:
+            truth.stop()
 
 
 # -- one companion flight and its figures ---------------------------------------------------------
