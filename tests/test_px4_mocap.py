@@ -13,25 +13,22 @@ What is asserted and why:
   standard deviation: what one unfiltered pose of the configured noise would add in 3-D.
   EKF2 fuses 100 poses a second, so its share of that noise is far smaller; what remains is
   mostly SIH's noisy IMU (measured: 1-2 cm).
-- The hover goal of issue 8 (truth-vs-reference RMS <= 5 cm in the mission phase) is a
-  controller goal that holds physically here (the estimate's floor is 1-2 cm), but today's
-  MSMC limit-cycles on real PX4 and holds 6-9 cm (strict xfail until the controller work on
-  main makes it pass; then the marker goes).
+- Hovering (config/companion_mocap.toml's MSMC) within HOVER_BOUND_M by truth. The issue's goal,
+  truth-vs-reference RMS <= 5 cm in the mission phase, holds physically here (the estimate's floor
+  is 1-2 cm) and single flights reach 5.0-8 cm (docs/results.md); the bound catches what breaks
+  the setup or the controller (a limit cycle or a lost estimate gives 20-60 cm).
   The goal "<= 0.2x PX4's own position control" is not asserted: in this setup PX4's position
-  control holds 7.6 cm in hover, a fifth of which is below the estimate's own error.
+  control holds 7.3-7.6 cm in hover, a fifth of which is below the estimate's own error.
 """
 
 import math
-from dataclasses import dataclass
-from pathlib import Path
 
 import pytest
 
-from companion.tools import px4_sitl  # noqa: E402
-from companion.config import CONFIG_DIR  # noqa: E402
-from companion.mocap import reported_std  # noqa: E402
-from companion.px4_params import ParamClient  # noqa: E402
-from companion.tools.px4_mocap import fly_companion, flight_metrics, mocap_setup  # noqa: E402
+from companion.tools import px4_sitl
+from companion.tools.flight_metrics import flight_figures, read_tlog
+from companion.tools.px4_flight import FlightSpec, fly_px4
+from companion.tools.px4_mocap import MocapSetup
 
 pytestmark = pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_sitl.missing_reason())
 
@@ -42,56 +39,38 @@ HOVER_BOUND_M = 0.10        # one flight's hover RMS scatters 5-8 cm between fli
 FLYING = ("takeoff", "mission", "landing")
 
 
-@dataclass
-class MocapFlight:
-    returncode: int
-    output: str
-    metrics: dict
-    rebooted: bool
-    params_after: dict
-    bridge_sent: int
-    bridge_rejected: dict
-    position_std: float
-
-
 @pytest.fixture(scope="module")
-def mocap_flight(tmp_path_factory) -> MocapFlight:
-    px4 = px4_sitl.start_px4()
-    try:
-        with mocap_setup(px4) as mocap:
-            sent0 = mocap.bridge.sent
-            run = fly_companion(px4, "paper_takeoff_hover_land", "msmc", tmp_path_factory.mktemp("mocap_logs"),
-                                config=CONFIG_DIR / "companion_mocap.toml")
-            truth = mocap.truth.trace(mocap.origin)
-            params_after = ParamClient(mocap.monitor).verify(mocap.params)
-            bridge = mocap.bridge
-            flight = MocapFlight(run.returncode, run.stdout[-2000:] + run.stderr[-1000:],
-                                 flight_metrics(run.log_path, truth) if run.log_path else {}, mocap.rebooted,
-                                 params_after, bridge.sent - sent0, dict(bridge.rejected),
-                                 reported_std(mocap.cfg)[0])
-    finally:
-        px4.stop()
-    return flight
+def mocap_flight(tmp_path_factory):
+    """(the flight, its figures per flying phase) of the MSMC in the indoor setup on a fresh PX4."""
+    flight = fly_px4(FlightSpec("paper_takeoff_hover_land", "msmc", setup="mocap"),
+                     tmp_path_factory.mktemp("mocap_flight"), setup=MocapSetup())
+    figures = {}
+    if flight.log_path is not None and flight.truth is not None:
+        log = read_tlog(flight.log_path)
+        figures = {phase: flight_figures(log, flight.truth, flight.spec.mission, phases=(phase,))
+                   for phase in FLYING}
+    return flight, figures
 
 
 def test_flight_completes_with_the_parameters_in_place(mocap_flight):
-    f = mocap_flight
-    assert f.returncode == 0, f.output
-    assert f.rebooted and f.params_after == {}
-    assert f.bridge_rejected == {} and f.bridge_sent > 0
+    flight, _ = mocap_flight
+    report = flight.setup_report
+    assert flight.returncode == 0, flight.error + flight.stdout[-2000:] + flight.stderr[-1000:]
+    assert report["rebooted"] and report["parameters_after"] == [], report
+    assert report["poses_rejected"] == {} and report["poses_sent"] > 0, report
 
 
 def test_estimate_is_mocap_grade_in_flight(mocap_flight):
-    f = mocap_flight
-    bound = GOAL_ESTIMATE_M + math.sqrt(3.0) * f.position_std
+    flight, figures = mocap_flight
+    bound = GOAL_ESTIMATE_M + math.sqrt(3.0) * flight.setup_report["position_std_m"]
     for phase in FLYING:
-        m = f.metrics[phase]
-        assert m["samples"] > 100, (phase, m)
-        assert m["truth_vs_est"] <= bound, (phase, m, bound)
+        f = figures[phase]
+        assert f.get("window") is not None, (phase, f)
+        assert f["truth_vs_est"] <= bound, (phase, f["truth_vs_est"], bound)
 
 
 def test_hover_by_truth(mocap_flight):
     """Hovering within HOVER_BOUND_M by truth. The issue's goal is GOAL_HOVER_M, which single flights
     reach only sometimes (docs/results.md has the figures); this bound catches what breaks the setup."""
-    m = mocap_flight.metrics["mission"]
-    assert m["truth_vs_ref"] <= HOVER_BOUND_M, m
+    _, figures = mocap_flight
+    assert figures["mission"]["truth_vs_ref"] <= HOVER_BOUND_M, figures["mission"]["truth_vs_ref"]

@@ -67,6 +67,10 @@ class Setup:
     def stop(self) -> None:
         """Stop it (always called, also after a failure)."""
 
+    def report(self) -> dict:
+        """What the setup did, for the flight's record (JSON-able)."""
+        return {}
+
 
 class GpsSetup(Setup):
     """PX4 SIH as it boots: EKF2 on simulated IMU, baro, magnetometer and GPS (20-40 cm from truth)."""
@@ -194,6 +198,7 @@ class Px4Flight:
     action_time: float | None = None     # wall time [unix s] the action was taken
     exit_time: float | None = None       # wall time [unix s] the companion ended
     gcs_heartbeats: list = field(default_factory=list)
+    setup_report: dict = field(default_factory=dict)
     error: str = ""
 
     def line_time(self, needle: str) -> float | None:
@@ -208,13 +213,15 @@ def _companion_command(spec: FlightSpec, px4: Px4Sitl, log_dir: Path, setup: Set
             "--controller", spec.controller, "--log-dir", str(log_dir), *config, *spec.companion_args]
 
 
-def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: bool = False) -> Px4Flight:
-    """Fly ``spec`` on a fresh PX4 and return the outcome; PX4, truth and helpers are always stopped."""
+def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: bool = False,
+            setup: Setup | None = None) -> Px4Flight:
+    """Fly ``spec`` on a fresh PX4 and return the outcome; PX4, truth and helpers are always stopped.
+    ``setup`` replaces the one ``spec.setup`` names (e.g. one configured otherwise)."""
     if spec.action is not None and spec.action not in ACTIONS:
         raise ValueError(f"action must be one of {', '.join(ACTIONS)}, got {spec.action!r}")
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="px4_flight_"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    setup = make_setup(spec.setup)
+    setup = setup or make_setup(spec.setup)
     t0 = time.monotonic()
     px4 = truth = gcs = proc = None
     flight = Px4Flight(spec, None, "", "", None, None, "", -1, 0.0)
@@ -252,6 +259,7 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
             gcs.close()
             flight.gcs_heartbeats = list(gcs.heartbeats)
         setup.stop()
+        flight.setup_report = setup.report()
         if truth is not None:
             truth.stop()
             flight.truth = truth.trace() if len(truth) else None
@@ -297,7 +305,7 @@ def _save(flight: Px4Flight, log_dir: Path) -> None:
         "mission": spec.mission, "controller": spec.controller, "setup": spec.setup, "action": spec.action,
         "returncode": flight.returncode, "error": flight.error, "instance": flight.instance,
         "action_time": flight.action_time, "exit_time": flight.exit_time, "wall_time": flight.wall_time,
-        "log": flight.log_path.name if flight.log_path else None}, indent=1))
+        "setup_report": flight.setup_report, "log": flight.log_path.name if flight.log_path else None}, indent=1))
     if flight.truth is not None:
         tr = flight.truth
         np.savez(log_dir / "truth.npz", time=tr.time, position=tr.position, velocity=tr.velocity, q=tr.q,

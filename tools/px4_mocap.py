@@ -1,13 +1,9 @@
 """The indoor (mocap-grade) setup on real PX4 SITL: EKF2 on external vision, fed with SIH's truth.
 
-    px4 = start_px4()
-    with mocap_setup(px4, noise=(0.005, 0.5), delay=0.0) as mocap:   # EKF2 params, reboot, bridge
-        flight = fly_companion(px4, "circle", "msmc", log_dir)         # the companion on px4.connect
-        truth = mocap.truth.trace(mocap.origin)                        # SIH's truth in the mocap frame
-    print(flight_metrics(flight.log_path, truth)["mission"])
-    px4.stop()
+    flight = fly_px4(FlightSpec("circle", "msmc", setup="mocap"))    # tools/px4_flight, MocapSetup
+    with mocap_setup(px4, noise=(0.005, 0.5), delay=0.0) as mocap:   # or by hand on a running PX4
 
-    python tools/px4_mocap.py --mission circle --controller cascade [--config OVERLAY] [--noise 0.005 0.5]
+    python tools/px4_bench.py --setup mocap --out out/px4_bench_mocap
 
 ``mocap_setup`` writes ``[ekf2]`` of config/mocap.toml with PARAM_SET on PX4's onboard payload
 link (14280+N -> 14030+N, which nothing else here uses), waits for PX4's autosave of ``parameters.bson``,
@@ -21,12 +17,7 @@ EKF2's local position agrees with the poses.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import subprocess
-import sys
-import tempfile
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -34,19 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
-
-from pymavlink import mavutil  # noqa: E402
-
-from companion.flight import Phase  # noqa: E402
-from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, CONTROL_INDEX  # noqa: E402
 from companion.link import MavLink  # noqa: E402
 from companion.mocap import (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY, MocapBridge, MocapConfig, Pose,  # noqa: E402
-                             ekf2_parameters, load_mocap_config, wait_for_autopilot, with_bridge)
+                             ekf2_parameters, load_mocap_config, reported_std, wait_for_autopilot, with_bridge)
 from companion.px4_params import ParamClient, ParamValue  # noqa: E402
 from companion.config import CONFIG_DIR  # noqa: E402
 from companion.tools.px4_flight import Setup  # noqa: E402
-from companion.tools.px4_sitl import Px4Sitl, TruthRecorder, TruthSample, geodetic_to_ned, start_px4  # noqa: E402
+from companion.tools.px4_sitl import Px4Sitl, TruthRecorder, TruthSample, geodetic_to_ned  # noqa: E402
 
 GCS_SYSID, GCS_COMPID = 255, 190
 MSG_LOCAL_POSITION_NED = 32
@@ -203,6 +188,7 @@ class MocapSetup(Setup):
         self.session: MocapSession | None = None
         self._monitor: MavLink | None = None
         self._rebooted = False
+        self._report: dict = {}
 
     def prepare(self, px4: Px4Sitl) -> Px4Sitl:
         self._monitor, self._rebooted = configure_ekf2(px4, ekf2_parameters(self.cfg))
@@ -222,10 +208,22 @@ class MocapSetup(Setup):
             session.wait_ekf()
 
     def stop(self) -> None:
-        if self.session is not None:
-            self.session.close(stop_truth=False)
+        session = self.session
+        if session is not None:
+            if session.bridge is not None:
+                self._report = {"rebooted": session.rebooted, "poses_sent": session.bridge.sent,
+                                "poses_rejected": dict(session.bridge.rejected),
+                                "parameters_after": sorted(ParamClient(session.monitor).verify(session.params)),
+                                "ekf_offset_m": session.ekf_offset_m, "position_std_m": reported_std(self.cfg)[0]}
+            session.close(stop_truth=False)
         elif self._monitor is not None:
             self._monitor.close()
+
+    def report(self) -> dict:
+        """Whether PX4 was rebooted, the poses sent and rejected, the parameters that no longer read back
+        as written after the flight (none), EKF2's agreement with the poses at the start [m] and the
+        pose standard deviation reported to EKF2 [m]."""
+        return dict(self._report)
 
 
 @contextmanager
@@ -250,150 +248,3 @@ def mocap_setup(px4: Px4Sitl, noise: tuple[float, float] | None = None, delay: f
         setup.stop()
         if truth is not None:
             truth.stop()
-
-
-# -- one companion flight and its figures ---------------------------------------------------------
-@dataclass
-class CompanionRun:
-    returncode: int
-    stdout: str
-    stderr: str
-    log_path: Path | None
-    wall_time: float
-
-
-def fly_companion(px4: Px4Sitl, mission: str, controller: str = "msmc", log_dir: Path | None = None,
-                  config: str | Path | None = None, extra_args=(), timeout: float = 120.0) -> CompanionRun:
-    """Run ``companion`` on PX4's onboard link until it exits."""
-    log_dir = Path(log_dir or tempfile.mkdtemp(prefix="px4_mocap_logs_"))
-    cmd = [sys.executable, "-m", "companion.cli", "--connect", px4.connect, "--mission", mission, "--yes",
-           "--controller", controller, "--log-dir", str(log_dir), *extra_args]
-    if config is not None:
-        cmd += ["--config", str(config)]
-    t0 = time.monotonic()
-    try:
-        done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
-        code, out, err = done.returncode, done.stdout, done.stderr
-    except subprocess.TimeoutExpired as exc:
-        code, out, err = -1, exc.stdout or "", f"companion did not finish within {timeout:g} s"
-        out = out.decode(errors="replace") if isinstance(out, bytes) else out
-    logs = sorted(log_dir.glob("*.tlog"))
-    return CompanionRun(code, out, err, logs[-1] if logs else None, time.monotonic() - t0)
-
-
-def control_records(log: Path) -> dict[str, np.ndarray]:
-    """The companion's control records: wall time of logging [unix s], phase code, mission time [s],
-    estimate ``pos``, reference ``pos_d`` [m, NED] and measured body rates ``omega`` [rad/s]."""
-    mlog = mavutil.mavlink_connection(str(log), dialect="common", robust_parsing=True)
-    rows = []
-    while True:
-        msg = mlog.recv_msg()
-        if msg is None:
-            break
-        if (msg.get_type() == "DEBUG_FLOAT_ARRAY" and msg.name == CONTROL_ARRAY_NAME
-                and msg.array_id == CONTROL_ARRAY_ID):
-            rows.append((msg._timestamp, *msg.data))
-    a = np.array(rows, dtype=float).reshape(-1, 59)
-    data = a[:, 1:]
-    return {"wall": a[:, 0], "phase": data[:, CONTROL_INDEX["phase"]][:, 0],
-            "t_mission": data[:, CONTROL_INDEX["t_mission"]][:, 0], "pos": data[:, CONTROL_INDEX["pos"]],
-            "pos_d": data[:, CONTROL_INDEX["pos_d"]], "omega": data[:, CONTROL_INDEX["omega"]]}
-
-
-def _rms(v: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum(v * v, axis=1)))) if len(v) else math.nan
-
-
-def spectral_peak(x: np.ndarray, t: np.ndarray) -> float:
-    """Frequency [Hz] of the largest peak of ``x``'s spectrum above 0.5 Hz (resampled evenly)."""
-    if len(x) < 64:
-        return math.nan
-    grid = np.linspace(t[0], t[-1], len(t))
-    y = np.interp(grid, t, x)
-    y = (y - y.mean()) * np.hanning(len(y))
-    power = np.abs(np.fft.rfft(y)) ** 2
-    freq = np.fft.rfftfreq(len(y), (grid[-1] - grid[0]) / (len(grid) - 1))
-    band = freq > 0.5
-    return float(freq[band][np.argmax(power[band])]) if band.any() else math.nan
-
-
-def phase_metrics(rec: dict, truth, phases: tuple[str, ...]) -> dict[str, float]:
-    """Errors in ``phases`` (names of companion.flight.PHASES), truth and estimate kept apart [m, rad/s]:
-    est_vs_ref (the companion's own view), truth_vs_ref, truth_vs_est (the EKF's error), per-axis
-    truth_vs_est, roll/pitch rate RMS and their spectral peaks."""
-    mask = np.isin(rec["phase"], [Phase(p).code for p in phases]) & np.isfinite(rec["pos_d"][:, 0])
-    wall = rec["wall"][mask]
-    inside = (wall >= truth.time[0]) & (wall <= truth.time[-1])
-    wall = wall[inside]
-    pos, pos_d = rec["pos"][mask][inside], rec["pos_d"][mask][inside]
-    omega = rec["omega"][mask][inside]
-    if len(wall) == 0:
-        return {"samples": 0}
-    true_pos = np.stack([np.interp(wall, truth.time, truth.position[:, i]) for i in range(3)], axis=1)
-    tve = true_pos - pos
-    return {"samples": int(len(wall)), "duration_s": float(wall[-1] - wall[0]),
-            "est_vs_ref": _rms(pos - pos_d), "truth_vs_ref": _rms(true_pos - pos_d), "truth_vs_est": _rms(tve),
-            "truth_vs_est_max": float(np.max(np.linalg.norm(tve, axis=1))),
-            "truth_vs_est_axes": [float(np.sqrt(np.mean(tve[:, i] ** 2))) for i in range(3)],
-            "truth_vs_ref_max": float(np.max(np.linalg.norm(true_pos - pos_d, axis=1))),
-            "roll_rate_rms": float(np.sqrt(np.mean(omega[:, 0] ** 2))),
-            "pitch_rate_rms": float(np.sqrt(np.mean(omega[:, 1] ** 2))),
-            "roll_rate_peak_hz": spectral_peak(omega[:, 0], wall)}
-
-
-def flight_metrics(log: Path, truth) -> dict[str, dict]:
-    """``phase_metrics`` of a companion log against SIH's truth: per phase and for the whole flight."""
-    rec = control_records(log)
-    out = {p: phase_metrics(rec, truth, (p,)) for p in ("takeoff", "mission", "landing")}
-    out["flight"] = phase_metrics(rec, truth, ("takeoff", "mission", "landing"))
-    return out
-
-
-def _format(name: str, m: dict) -> str:
-    if not m.get("samples"):
-        return f"{name:<9} no samples"
-    return (f"{name:<9} {m['duration_s']:5.1f} s  est-ref {100 * m['est_vs_ref']:6.2f} cm  truth-ref "
-            f"{100 * m['truth_vs_ref']:6.2f} cm  truth-est {100 * m['truth_vs_est']:5.2f} cm "
-            f"(max {100 * m['truth_vs_est_max']:4.1f})  rate rms {m['roll_rate_rms']:.2f}/{m['pitch_rate_rms']:.2f} "
-            f"rad/s, peak {m['roll_rate_peak_hz']:.1f} Hz")
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="Fly the companion on real PX4 SITL in the mocap-grade setup")
-    p.add_argument("--mission", default="paper_takeoff_hover_land")
-    p.add_argument("--controller", default="msmc", choices=("msmc", "cascade", "geometric"))
-    p.add_argument("--config", default=None, help="companion --config overlay (e.g. [msmc] delta = 0.25)")
-    p.add_argument("--mocap-config", default=None, help="mocap TOML (default config/mocap.toml)")
-    p.add_argument("--noise", type=float, nargs=2, default=None, metavar=("POS_M", "ATT_DEG"))
-    p.add_argument("--delay", type=float, default=None, help="bridge delay, s")
-    p.add_argument("--rate", type=float, default=None, help="bridge rate, Hz")
-    p.add_argument("--log-dir", default=None)
-    p.add_argument("--json", default=None, metavar="FILE", help="write the figures as JSON")
-    args = p.parse_args(argv)
-    t0 = time.monotonic()
-    px4 = start_px4()
-    try:
-        with mocap_setup(px4, args.noise, args.delay, args.rate, args.mocap_config) as mocap:
-            print(f"PX4 instance {px4.instance} rebooted in the indoor setup after {time.monotonic() - t0:.1f} s; "
-                  f"EKF2 within {100 * mocap.ekf_offset_m:.1f} cm of the poses")
-            run = fly_companion(px4, args.mission, args.controller, args.log_dir, args.config)
-            truth = mocap.truth.trace(mocap.origin)
-            bridge = mocap.bridge.summary()
-    finally:
-        px4.stop()
-    print(run.stdout[-1500:], run.stderr[-800:])
-    print(f"companion exit {run.returncode}, log {run.log_path}; {bridge}; wall {time.monotonic() - t0:.1f} s")
-    if run.log_path is None:
-        return 1
-    metrics = flight_metrics(run.log_path, truth)
-    for name, m in metrics.items():
-        print(_format(name, m))
-    if args.json:
-        Path(args.json).write_text(json.dumps({"mission": args.mission, "controller": args.controller,
-                                               "config": args.config, "exit": run.returncode, "bridge": bridge,
-                                               "log": str(run.log_path), "phases": metrics}, indent=1))
-    return 0 if run.returncode == 0 else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())
