@@ -41,6 +41,7 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 
 from companion.tools import px4_sitl  # noqa: E402
+from companion.tools.flight_metrics import LINE_MAX as PEAK_MAX  # noqa: E402
 from companion.tools.flight_metrics import (FlightLog, arm_offset, estimate_lag, flight_figures, ground_level,  # noqa: E402
                             interpolate, read_tlog, settled_window)
 from companion.tools.px4_flight import POSCTL_MAIN_MODE, FlightSpec, fly_many  # noqa: E402
@@ -52,7 +53,6 @@ TOUCHDOWN_MAX = 0.5          # m/s by truth, the issue's goal
 TRACKING_RATIO = 0.5         # MSMC estimate-vs-reference RMS / PX4's own position control's
 STEP_RATIO = 1.0             # the same on paper_stabilize's step (module docstring)
 RATE_CORRELATION_S = 1.3     # s, correlation time of EKF2's velocity error, which drives the slow rate activity
-PEAK_MAX = 10.0              # PSD peak / octave background
 GPS_GRADE_M = 1.0            # m, truth vs estimate RMS in flight
 CLOCK_MATCH_S = 0.15         # s, about four truth samples
 COM_OF_LOSS_T = 1.0          # s, PX4's offboard-loss timeout (px4-offboard-facts section 2)

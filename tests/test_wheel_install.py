@@ -55,7 +55,8 @@ def test_the_installed_package_is_not_the_checkout(fresh_venv):
     assert all(line.startswith(site) for line in out), out
     shipped = Path(out[1])
     assert {p.name for p in (shipped / "missions").glob("*.toml")} >= {"circle.toml", "paper_stabilize.toml"}
-    assert (shipped / "vehicles" / "sih.toml").is_file() and (shipped / "companion.toml").is_file()
+    assert {p.name for p in (shipped / "vehicles").glob("*.toml")} >= {"default.toml", "paper.toml"}
+    assert (shipped / "companion.toml").is_file() and (shipped / "companion_mocap.toml").is_file()
 
 
 def test_entry_points_fly_and_convert_from_package_data(fresh_venv):

@@ -37,6 +37,7 @@ ARM_WINDOW_S = 1.0          # s before arming over which truth is matched to the
 SPECTRUM_BAND_HZ = (0.5, 0.8)   # low edge [Hz] (above the missions' own 0.08-0.2 Hz), high edge x Nyquist
 SEGMENT_S = 2.56            # Welch segment length [s] (0.39 Hz resolution)
 NEIGHBOUR_BINS = 6          # bins either side of a spectral peak that make its background
+LINE_MAX = 10.0             # prominence above which a spectral peak is a line (a limit cycle)
 TOUCHDOWN_HEIGHT_M = 0.5    # truth heights below which the downward speed counts as touch-down speed
 ON_GROUND_M = 0.05          # truth height counted as on the ground [m]
 CONTACT_BAND_M = 0.15       # truth heights over which the speed at contact is taken [m]
@@ -188,10 +189,12 @@ class Spectrum:
 
 
 def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
-    """Peak of the Welch PSD of roll + pitch rate (columns of ``rates``; resampled uniformly) in
-    SPECTRUM_BAND_HZ, and how much it stands out: its PSD over the median PSD of its neighbourhood,
-    the bins 2 to NEIGHBOUR_BINS away on either side (0.8-2.3 Hz at 0.39 Hz resolution). A smooth
-    closed-loop response gives 1-3; a limit cycle (a line) gives far more."""
+    """The line that stands out most in the Welch PSD of roll + pitch rate (columns of ``rates``;
+    resampled uniformly) within SPECTRUM_BAND_HZ. A bin's prominence is its PSD over the power law
+    (a line in log-log) fitted through its neighbourhood, the bins 2 to NEIGHBOUR_BINS away on either
+    side: the rate activity of a closed loop is red (it falls with frequency), so a bare median of the
+    neighbours would call the band's lowest bin a peak. A smooth closed-loop response gives 1-3; a
+    limit cycle (a line) gives far more."""
     from scipy.signal import welch
     if t.size < 16:
         return Spectrum(math.nan, math.nan)
@@ -204,13 +207,19 @@ def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
         f, p = welch(np.interp(grid, t, rates[:, k]), fs=fs, nperseg=nper, detrend="linear")
         psd = psd + p
     band = np.nonzero((f >= SPECTRUM_BAND_HZ[0]) & (f <= SPECTRUM_BAND_HZ[1] * fs / 2))[0]
-    if not band.size:
-        return Spectrum(math.nan, math.nan)
-    i = int(band[np.argmax(psd[band])])
-    offset = np.abs(np.arange(f.size) - i)
-    near = np.nonzero((offset >= 2) & (offset <= NEIGHBOUR_BINS) & (f > 0))[0]
-    background = float(np.median(psd[near])) if near.size else math.nan
-    return Spectrum(float(f[i]), float(psd[i] / background) if background > 0 else math.nan)
+    best = Spectrum(math.nan, math.nan)
+    positive = (f > 0) & (psd > 0)
+    log_f, log_p = np.log(np.where(positive, f, 1.0)), np.log(np.where(positive, psd, 1.0))
+    for i in band:
+        offset = np.abs(np.arange(f.size) - i)
+        near = np.nonzero((offset >= 2) & (offset <= NEIGHBOUR_BINS) & positive)[0]
+        if near.size < 3 or not positive[i]:
+            continue
+        slope, intercept = np.polyfit(log_f[near], log_p[near], 1)
+        prominence = float(np.exp(log_p[i] - (intercept + slope * log_f[i])))
+        if not prominence <= best.prominence:
+            best = Spectrum(float(f[i]), prominence)
+    return best
 
 
 def rms(values: np.ndarray) -> float:

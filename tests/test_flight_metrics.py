@@ -1,0 +1,42 @@
+"""tools/flight_metrics' rate spectrum: red closed-loop rate activity is not a line, a limit cycle is."""
+
+import numpy as np
+import pytest
+
+from companion.tools.flight_metrics import LINE_MAX as PEAK_MAX, rate_spectrum
+
+RATE_HZ = 50.0           # the companion's ODOMETRY rate from PX4
+MISSION_S = 20.0         # a circle's two laps
+
+
+def red_rates(seed: int, correlation_s: float, rms: tuple[float, float]) -> np.ndarray:
+    """Roll and pitch rate [rad/s]: first-order Gauss-Markov noise of the given correlation time."""
+    rng = np.random.default_rng(seed)
+    n, dt = int(MISSION_S * RATE_HZ), 1.0 / RATE_HZ
+    a = np.exp(-dt / correlation_s)
+    out = np.zeros((n, 2))
+    kick = rng.standard_normal((n, 2)) * np.sqrt(1.0 - a * a) * np.asarray(rms)
+    for k in range(1, n):
+        out[k] = a * out[k - 1] + kick[k]
+    return out
+
+
+@pytest.mark.parametrize("correlation_s", [0.3, 1.3, 3.0])
+def test_red_rate_activity_has_no_line(correlation_s):
+    """EKF2's velocity error (correlation ~1.3 s) drives red rate activity: its PSD is highest at the
+    band's low edge, which is no peak."""
+    t = np.arange(int(MISSION_S * RATE_HZ)) / RATE_HZ
+    for seed in range(10):
+        spectrum = rate_spectrum(t, red_rates(seed, correlation_s, (0.12, 0.06)))
+        assert spectrum.prominence <= PEAK_MAX, (seed, spectrum)
+
+
+def test_a_limit_cycle_stands_out_at_its_frequency():
+    """The limit cycle that PX4's rate loop closed: 2 Hz, 0.3 rad/s RMS (the least of the measured
+    0.3-0.8), over the same red activity."""
+    t = np.arange(int(MISSION_S * RATE_HZ)) / RATE_HZ
+    for seed in range(10):
+        rates = red_rates(seed, 1.3, (0.12, 0.06))
+        rates[:, 0] += 0.3 * np.sqrt(2.0) * np.sin(2.0 * np.pi * 2.0 * t)
+        spectrum = rate_spectrum(t, rates)
+        assert spectrum.prominence > PEAK_MAX and abs(spectrum.frequency - 2.0) < 0.4, (seed, spectrum)
