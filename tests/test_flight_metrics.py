@@ -31,6 +31,23 @@ def test_red_rate_activity_has_no_line(correlation_s):
         assert spectrum.prominence <= PEAK_MAX, (seed, spectrum)
 
 
+def test_red_activity_over_the_gyro_floor_has_no_line():
+    """The MSMC's rates on PX4: activity below ~0.5 Hz through a second-order roll-off (a closed
+    loop's) onto the white floor of the gyro noise (0.08 / 0.04 rad/s RMS through PX4's filter). On
+    the slope, a power law fitted through the floor alone would make a bin a peak of ~10."""
+    t = np.arange(int(MISSION_S * RATE_HZ)) / RATE_HZ
+    a = np.exp(-1.0 / (RATE_HZ * 0.5))                     # two first-order lags of 0.5 s
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        kick, lag1, lag2 = rng.standard_normal((t.size, 2)), np.zeros((t.size, 2)), np.zeros((t.size, 2))
+        for k in range(1, t.size):
+            lag1[k] = a * lag1[k - 1] + (1.0 - a) * kick[k]
+            lag2[k] = a * lag2[k - 1] + (1.0 - a) * lag1[k]
+        rates = lag2 / lag2.std(axis=0) * (0.15, 0.075) + rng.standard_normal(lag2.shape) * (0.08, 0.04)
+        spectrum = rate_spectrum(t, rates)
+        assert spectrum.prominence <= PEAK_MAX, (seed, spectrum)
+
+
 def test_a_limit_cycle_stands_out_at_its_frequency():
     """The limit cycle that PX4's rate loop closed: 2 Hz, 0.3 rad/s RMS (the least of the measured
     0.3-0.8), over the same red activity."""

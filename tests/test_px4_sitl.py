@@ -16,8 +16,9 @@ Bounds, from physics and the issue's goals (docs/results.md, "Real PX4"), never 
   EKF2's velocity error, correlated over ~1.3 s (docs/derivation.md) and different in every flight,
   so an RMS over a window of T s rests on N = T / 1.3 s independent values and the ratio of two
   flights is allowed 3 sigma, 1 + 3/sqrt(N) (rate_tolerance). A limit cycle is 5-10 x;
-- no spectral peak that stands out: the roll + pitch rate PSD at its peak <= 10 x the median of its
-  neighbouring bins (a line; a closed loop's smooth response gives 1-3);
+- no spectral line: the roll + pitch rate PSD nowhere above 0.5 Hz more than 10 x the power law
+  fitted through its neighbouring bins (flight_metrics.rate_spectrum; a closed loop's red response
+  gives 1-4, tests/test_flight_metrics.py);
 - truth and estimate share one clock: on the moving missions, the wall-clock shift that best matches
   them is within CLOCK_MATCH_S (both are stamped on receipt on one machine; a misalignment would be
   hundreds of ms), and after the arming alignment they stay within GPS_GRADE_M (the README's

@@ -190,11 +190,11 @@ class Spectrum:
 
 def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
     """The line that stands out most in the Welch PSD of roll + pitch rate (columns of ``rates``;
-    resampled uniformly) within SPECTRUM_BAND_HZ. A bin's prominence is its PSD over the power law
-    (a line in log-log) fitted through its neighbourhood, the bins 2 to NEIGHBOUR_BINS away on either
-    side: the rate activity of a closed loop is red (it falls with frequency), so a bare median of the
-    neighbours would call the band's lowest bin a peak. A smooth closed-loop response gives 1-3; a
-    limit cycle (a line) gives far more."""
+    resampled uniformly) within SPECTRUM_BAND_HZ. A line is a local maximum of the PSD; its
+    prominence is its PSD over the power law (a line in log-log) fitted through its neighbourhood,
+    the bins 2 to NEIGHBOUR_BINS away on either side. The rate activity of a closed loop is red (it
+    falls with frequency down to the gyro's white floor), so the band's lowest bins, on the slope,
+    are no peak. A smooth closed-loop response gives 1-4; a limit cycle gives far more."""
     from scipy.signal import welch
     if t.size < 16:
         return Spectrum(math.nan, math.nan)
@@ -213,7 +213,8 @@ def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
     for i in band:
         offset = np.abs(np.arange(f.size) - i)
         near = np.nonzero((offset >= 2) & (offset <= NEIGHBOUR_BINS) & positive)[0]
-        if near.size < 3 or not positive[i]:
+        local_max = psd[i] > psd[i - 1] and (i + 1 == psd.size or psd[i] >= psd[i + 1])
+        if near.size < 3 or not positive[i] or not local_max:
             continue
         slope, intercept = np.polyfit(log_f[near], log_p[near], 1)
         prominence = float(np.exp(log_p[i] - (intercept + slope * log_f[i])))
