@@ -15,7 +15,7 @@ What is asserted and why:
   mostly SIH's noisy IMU (measured: 1-2 cm).
 - Hovering (config/companion_mocap.toml's MSMC) within HOVER_BOUND_M by truth. The issue's goal,
   truth-vs-reference RMS <= 5 cm in the mission phase, holds physically here (the estimate's floor
-  is 1-2 cm) and single flights reach 5.0-8 cm (docs/results.md); the bound catches what breaks
+  is 1-2 cm) and single flights reach 4.7-8.2 cm (docs/mocap.md); the bound catches what breaks
   the setup or the controller (a limit cycle or a lost estimate gives 20-60 cm).
   The goal "<= 0.2x PX4's own position control" is not asserted: in this setup PX4's position
   control holds 7.3-7.6 cm in hover, a fifth of which is below the estimate's own error.
