@@ -152,3 +152,10 @@ def test_dask_local_cluster_gives_the_same_rows():
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         rows = compare.run_all(cases, workers=1, dask_address=cluster.scheduler_address)
     assert rows == [compare.run_case(cases[0])]
+
+
+def test_a_mavlink_case_flies_against_the_mock():
+    """The MAVLink path end to end without link latency: the companion (quiet) listens, the mock in lockstep."""
+    row = compare.run_case(compare.Case("paper_takeoff_hover_land", "msmc", "mavlink", latency_s=0.0))
+    assert row.get("status") != "failed", row.get("failure")
+    assert row["rms_pos_err_m"] < 0.05 and row["max_pos_err_m"] < 0.5, row    # the paper's band, the bench's failure bound

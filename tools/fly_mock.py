@@ -149,7 +149,9 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
                    *companion_args, "--connect"]
         if connect == "udpin":
             # The companion binds a free port and says which; the mock then sends there (as PX4 to 14540).
-            comp = subprocess.Popen(command + ["udpin:127.0.0.1:0"], cwd=REPO, stdout=subprocess.PIPE,
+            # That line is operator output, which --quiet silences; the output is captured here anyway.
+            listening = [arg for arg in command if arg != "--quiet"]
+            comp = subprocess.Popen(listening + ["udpin:127.0.0.1:0"], cwd=REPO, stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True)
             companion_port = None
             for line in comp.stdout:

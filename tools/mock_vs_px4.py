@@ -59,7 +59,9 @@ def load_control(log: Path, out: Path) -> dict:
     import csv
     from log2csv import convert
     convert(log, out)
-    rows = list(csv.DictReader((out / "control.csv").open()))
+    rows = list(csv.DictReader((out / "control.csv").open())) if (out / "control.csv").exists() else []
+    if not rows:
+        return {}
     return {k: (np.array([r[k] for r in rows]) if k == "phase_name" else
                 np.array([float(r[k]) if r[k] != "" else np.nan for r in rows])) for k in rows[0]}
 
@@ -78,7 +80,10 @@ def fly_px4(controller: str, mission: str, work: Path) -> dict:
     logs = sorted((work / "logs").glob("*.tlog"))
     if not logs:
         return {"status": f"no log (exit {proc.returncode}): {proc.stderr.strip()[-200:]}"}
-    figures = flight_figures(load_control(logs[-1], work / "csv"))
+    control = load_control(logs[-1], work / "csv")
+    if not control:
+        return {"status": f"no control records (exit {proc.returncode}): {proc.stdout.strip()[-160:]}"}
+    figures = flight_figures(control)
     reason = "" if proc.returncode == 0 else next(
         (line.split("result: ", 1)[1] for line in proc.stdout.splitlines() if "result: " in line), "")
     figures.update(status="ok" if proc.returncode == 0 else f"exit {proc.returncode} {reason}".strip(),
@@ -92,7 +97,11 @@ def fly_on_mock(controller: str, mission: str, work: Path, seed: int = 0) -> dic
                  log_dir=work / "logs")
     if flight.log_path is None:
         return {"status": f"no log (exit {flight.returncode})"}
-    figures = flight_figures(load_control(flight.log_path, work / "csv"))
+    control = load_control(flight.log_path, work / "csv")
+    if not control:
+        last = (flight.stdout.strip().splitlines() or ["no output"])[-1].strip()
+        return {"status": f"no control records (exit {flight.returncode}): {last[:160]}"}
+    figures = flight_figures(control)
     figures.update(status="ok" if flight.returncode == 0 else f"exit {flight.returncode}",
                    wall_s=round(flight.wall_time, 1))
     return figures
@@ -142,8 +151,13 @@ def main(argv=None) -> int:
         if px4_sitl_script() is None:
             print(f"mock_vs_px4: {missing_reason()}", file=sys.stderr)
             return 2
+    flights = [f for f in args.flights.split(",") if f]
+    bad = [f for f in flights if f.count(":") != 1]
+    if bad:
+        print(f"mock_vs_px4: --flights takes CONTROLLER:MISSION, not {bad[0]!r}", file=sys.stderr)
+        return 2
     results: dict = {}
-    for flight in [f for f in args.flights.split(",") if f]:
+    for flight in flights:
         controller, mission = flight.split(":")
         results[flight] = {}
         for peer in peers:
@@ -152,10 +166,11 @@ def main(argv=None) -> int:
             else:
                 runs = [fly_on_mock(controller, mission, out / f"{controller}_{mission}_mock_{seed}", seed)
                         for seed in seeds]
-                merged = {k: float(np.mean([r[k] for r in runs])) for k in runs[0] if isinstance(runs[0][k], float)}
+                flown = [r for r in runs if len(r) > 1] or runs[:1]
+                merged = {k: float(np.mean([r[k] for r in flown])) for k in flown[0] if isinstance(flown[0][k], float)}
                 merged["status"] = ", ".join(sorted({r["status"] for r in runs}))
-                if len(runs) > 1:
-                    merged["seeds"] = {k: [round(r[k], 4) for r in runs] for k, _, _ in METRICS if k in runs[0]}
+                if len(flown) > 1:
+                    merged["seeds"] = {k: [round(r[k], 4) for r in flown] for k, _, _ in METRICS if k in flown[0]}
                 results[flight][peer] = merged
             print(f"{flight} on {peer}: {json.dumps(results[flight][peer])}", flush=True)
     (out / "mock_vs_px4.json").write_text(json.dumps(results, indent=1) + "\n")
