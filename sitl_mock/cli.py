@@ -82,10 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--instance", type=_number(0, 99, int), default=0,
                    help="PX4 SITL instance: ports 18570+N, 14580+N -> 14540+N, system id N+1")
     p.add_argument("--gcs-port", type=local_port, help="local UDP port of the GCS link (default 18570+N; 0 = any free)")
-    p.add_argument("--gcs-remote-port", type=port, default=14550, help="GCS link sends to this port (14550)")
+    p.add_argument("--gcs-remote-port", type=local_port, default=14550,
+                   help="GCS link sends to this port (14550; 0 = nowhere until a client speaks)")
     p.add_argument("--onboard-port", type=local_port,
                    help="local UDP port of the onboard link (default 14580+N; 0 = any free)")
-    p.add_argument("--onboard-remote-port", type=port, help="onboard link sends to this port (default 14540+N)")
+    p.add_argument("--onboard-remote-port", type=local_port,
+                   help="onboard link sends to this port (default 14540+N; 0 = nowhere until a client speaks)")
     p.add_argument("--remote-host", default="127.0.0.1", help="host both links send to until latched")
     p.add_argument("--bind", default="0.0.0.0", help="address the links bind to")
     p.add_argument("--vehicle", default="default", help="vehicle file or preset name (default, sih)")
@@ -96,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds per lockstep period, a multiple of 0.002 (0.01)")
     p.add_argument("--lockstep-grace", type=_number(0.0005, 10.0), default=0.05,
                    help="wall seconds to wait for a setpoint before advancing anyway (0.05)")
+    p.add_argument("--lockstep-spin", type=_number(0.0, 0.1), default=0.0002,
+                   help="wall seconds of busy polling for a setpoint before blocking (0.0002)")
     p.add_argument("--seed", type=_number(0, 2 ** 31 - 1, int), default=0, help="seed of noise, gusts, losses")
     p.add_argument("--quiet", action="store_true", help="no state-change lines on stdout")
     p.add_argument("--loss", type=_number(0.0, 1.0), default=0.0, help="fraction of datagrams lost both ways")
@@ -140,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                   onboard_port=args.onboard_port, onboard_remote_port=args.onboard_remote_port,
                   remote_host=args.remote_host, bind_host=args.bind, vehicle=vehicle, disturbance=args.disturbance,
                   speed=args.speed, lockstep=args.lockstep, lockstep_period=args.lockstep_period,
-                  lockstep_grace=args.lockstep_grace, seed=args.seed, quiet=args.quiet,
+                  lockstep_grace=args.lockstep_grace, lockstep_spin=args.lockstep_spin, seed=args.seed, quiet=args.quiet,
                   loss_in=args.loss if args.loss_in is None else args.loss_in,
                   loss_out=args.loss if args.loss_out is None else args.loss_out, latency=args.latency,
                   blackouts=tuple(args.blackout), mass_changes=tuple(args.mass_change), gusts=tuple(args.gust),
@@ -163,15 +167,19 @@ def main(argv: list[str] | None = None) -> int:
     if not args.quiet:
         g, o = server.links
         mode = "lockstep" if args.lockstep else f"speed {args.speed:g}"
+        def remote(link):
+            return f"{link.remote[0]}:{link.remote[1]}" if link.remote else "its first client"
         print(f"[sitl_mock] PX4 SITL stand-in: system {server.sysid}, vehicle {vehicle.name}, disturbance "
-              f"{args.disturbance}, {mode}; GCS link udp {g.local_port} -> {g.remote[0]}:{g.remote[1]}, "
-              f"onboard link udp {o.local_port} -> {o.remote[0]}:{o.remote[1]}", flush=True)
+              f"{args.disturbance}, {mode}; GCS link udp {g.local_port} -> {remote(g)}, "
+              f"onboard link udp {o.local_port} -> {remote(o)}", flush=True)
     try:
         server.run()
     except KeyboardInterrupt:
         pass
     finally:
         server.close()
+        if not args.quiet:
+            print(f"[sitl_mock] exit: {server.cpu_line()}", flush=True)
     return 0
 
 

@@ -44,9 +44,12 @@ class Faults:
 
 
 class Link:
-    """One UDP MAVLink link: binds ``local_port``, sends to ``remote`` until latched."""
+    """One UDP MAVLink link: binds ``local_port``, sends to ``remote`` until latched.
 
-    def __init__(self, name: str, mode: str, local_port: int, remote: tuple[str, int], sysid: int, compid: int,
+    A ``remote`` of None (port 0) sends nothing until a client has spoken to the link.
+    """
+
+    def __init__(self, name: str, mode: str, local_port: int, remote: tuple[str, int] | None, sysid: int, compid: int,
                  faults: Faults | None = None, bind_host: str = "0.0.0.0"):
         self.name, self.mode = name, mode
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -63,7 +66,12 @@ class Link:
         self.outbox: deque = deque()
         self.setpoints_received = 0
         self.counters = dict(datagrams=0, messages=0, bad_crc=0, malformed=0, oversized=0, dropped_in=0,
-                             dropped_out=0, blacked_out=0, sent=0, send_errors=0)
+                             dropped_out=0, blacked_out=0, sent=0, send_errors=0, unaddressed=0)
+
+    @property
+    def silent(self) -> bool:
+        """True while the link has nowhere to send (no remote configured and no client yet)."""
+        return self.remote is None
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -128,6 +136,9 @@ class Link:
 
     def send(self, msg, now: float) -> None:
         """Encode and send ``msg`` now or after the link's latency, subject to loss/blackout."""
+        if self.remote is None:
+            self.counters["unaddressed"] += 1
+            return
         f = self.faults
         if f.blackouts and f.blacked_out(now):
             self.counters["blacked_out"] += 1

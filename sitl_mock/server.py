@@ -27,7 +27,7 @@ from sitl_mock.streams import Streams
 from sitl_mock.vehicle import Vehicle
 
 TICK = 0.002
-LOCKSTEP_SPIN = 0.002
+LOCKSTEP_SPIN = 0.0002    # s of busy polling for the setpoint before blocking (a longer spin starves a busy machine)
 PHYSICS_DT = 0.001
 EARTH_RADIUS = 6371000.0
 MAG_NED = np.array((0.21, 0.015, 0.43))
@@ -55,6 +55,7 @@ class Options:
     lockstep: bool = False
     lockstep_period: float = 0.01
     lockstep_grace: float = 0.05
+    lockstep_spin: float = LOCKSTEP_SPIN
     seed: int = 0
     quiet: bool = False
     loss_in: float = 0.0
@@ -111,10 +112,10 @@ class MockServer:
         ob_port = opt.onboard_port if opt.onboard_port is not None else 14580 + i
         ob_remote = opt.onboard_remote_port if opt.onboard_remote_port is not None else 14540 + i
         self.links = [
-            mio.Link("gcs", "normal", gcs_port, (opt.remote_host, opt.gcs_remote_port), self.sysid, self.compid,
-                     faults(), opt.bind_host),
-            mio.Link("onboard", "onboard", ob_port, (opt.remote_host, ob_remote), self.sysid, self.compid,
-                     faults(), opt.bind_host),
+            mio.Link("gcs", "normal", gcs_port, (opt.remote_host, opt.gcs_remote_port) if opt.gcs_remote_port else None,
+                     self.sysid, self.compid, faults(), opt.bind_host),
+            mio.Link("onboard", "onboard", ob_port, (opt.remote_host, ob_remote) if ob_remote else None,
+                     self.sysid, self.compid, faults(), opt.bind_host),
         ]
         self.streams = {link.name: Streams(link.mode) for link in self.links}
         self.telemetry = Telemetry()
@@ -124,6 +125,7 @@ class MockServer:
         self.statustext_id = 0
         self._last_report = None
         self.running = True
+        self.cpu_start = None
         self.noise = self.vehicle.sensors
         self.has_noise = any(v > 0.0 for v in (self.noise.gyro_noise, self.noise.accel_noise,
                                                 self.noise.position_noise, self.noise.velocity_noise,
@@ -248,6 +250,8 @@ class MockServer:
     def _emit_telemetry(self) -> None:
         tm = None
         for link in self.links:
+            if link.silent:
+                continue
             due = self.streams[link.name].due(self.t)
             if not due:
                 continue
@@ -425,6 +429,7 @@ class MockServer:
 
     def run(self) -> None:
         warm_up(self.vehicle)
+        self.cpu_start = time.process_time()
         self._report()
         if self.opt.lockstep:
             self._run_lockstep()
@@ -455,7 +460,7 @@ class MockServer:
         while self.running and self.t < self.opt.duration:
             start = time.monotonic()
             deadline = start + grace
-            spin_until = start + LOCKSTEP_SPIN
+            spin_until = start + self.opt.lockstep_spin
             while True:
                 self.poll_input()
                 received = sum(link.setpoints_received for link in self.links)
@@ -470,6 +475,11 @@ class MockServer:
     def close(self) -> None:
         for link in self.links:
             link.close()
+
+    def cpu_line(self) -> str:
+        """Simulated time and the CPU the loop used (after the warm-up), for the exit line."""
+        cpu = time.process_time() - self.cpu_start if self.cpu_start is not None else 0.0
+        return f"simulated {self.t:.2f} s; cpu {cpu:.2f} s after start-up, {time.process_time():.2f} s in all"
 
 
 def warm_up(vehicle: Vehicle) -> None:

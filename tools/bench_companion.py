@@ -1,17 +1,24 @@
 """Benchmark of the companion against sitl_mock (the lead folds it into tools/bench.py).
 
-    python tools/bench_companion.py [--skip-realtime]
+    python tools/bench_companion.py [--repeat 5] [--skip-realtime]
 
-Prints: the end-to-end real-time factor of the paper mission in lockstep (simulated
-seconds / wall seconds of the whole run, goal >= 20x), the companion's time from
-telemetry arrival to setpoint sent (median, p99 over every control step, goal p99 < 1 ms),
-and its CPU use while flying at 100 Hz in real time (the mock in real time).
+Prints, as the median and the range over ``--repeat`` runs:
+- the end-to-end real-time factor of the paper mission in lockstep (simulated seconds / wall
+  seconds of the whole run, process start-up included; goal >= 20x) and of the flight loop
+  alone (goal >= 40x);
+- the CPU seconds both processes spent per simulated second, start-up included and for the flight
+  alone: the work, which the machine's load does not change much (the wall figures it does);
+- the companion's time from telemetry arrival to setpoint sent (median, p99 over every control
+  step, goal p99 < 1 ms), and its CPU use while flying at 100 Hz in real time (the mock in real time).
+The load average before the runs is printed too: on a shared machine the wall figures scale with it.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import resource
 import sys
 import tempfile
 from pathlib import Path
@@ -22,43 +29,65 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fly_mock import fly  # noqa: E402
 
 
-def run(mock_args, companion_args, label):
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run(mock_args, companion_args, label, mission="paper_takeoff_hover_land"):
+    """One flight: (flight, its control columns, figures)."""
     work = Path(tempfile.mkdtemp(prefix="bench_companion_"))
-    f = fly("paper_takeoff_hover_land", mock_args, list(companion_args), log_dir=work / "logs")
+    cpu0 = _children_cpu()
+    f = fly(mission, mock_args, list(companion_args), log_dir=work / "logs")
+    cpu = _children_cpu() - cpu0
     if f.returncode != 0:
-        raise SystemExit(f"{label}: companion exit {f.returncode}\n{f.stderr}")
+        raise SystemExit(f"{label}: companion exit {f.returncode}\n{f.stdout[-2000:]}\n{f.stderr}")
     c = f.load_control(work / "csv")
+    found = re.search(r"cpu ([\d.]+) s in ([\d.]+) s", f.stdout)
     sim = float(c["time"][-1])
-    lat = c["latency_ms"]
-    cpu = re.search(r"cpu ([\d.]+) s in ([\d.]+) s", f.stdout)
-    return f, sim, lat, cpu
+    flown = float(c["time"][-1] - c["time"][0])
+    flight_cpu, flight_wall = float(found.group(1)), float(found.group(2))
+    mock = re.search(r"exit: simulated ([\d.]+) s; cpu ([\d.]+) s after start-up", f.mock_output)
+    figures = {"mock_cpu_per_sim_s": float(mock.group(2)) / float(mock.group(1)) if mock else float("nan"),
+               "rtf_total": sim / f.wall_time, "rtf_flight": flown / flight_wall,
+               "cpu_per_sim_s_total": cpu / sim, "companion_cpu_per_sim_s_flight": flight_cpu / flown,
+               "startup_wall": f.wall_time - flight_wall, "sim": sim, "wall": f.wall_time}
+    return f, c, figures
 
 
-def c_time_span(f) -> float:
-    """Simulated seconds covered by the control steps (streaming to disarm)."""
-    t = f.control["time"]
-    return t[-1] - t[0]
+def spread(values) -> str:
+    v = np.asarray(values, dtype=float)
+    return f"{np.median(v):.2f} (range {v.min():.2f}-{v.max():.2f})"
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeat", type=int, default=3, help="lockstep runs (default 3)")
     p.add_argument("--skip-realtime", action="store_true", help="skip the 30 s real-time run")
     args = p.parse_args(argv)
-    f, sim, lat, cpu = run(["--lockstep"], [], "lockstep")
-    print(f"lockstep paper mission: {sim:.1f} s simulated in {f.wall_time:.2f} s wall "
-          f"(mock + companion start-up included) -> real-time factor {sim / f.wall_time:.1f}x")
-    flight_wall = float(cpu.group(2))
-    flown = float(c_time_span(f))
-    print(f"  flight loop only: {flown:.1f} s simulated in {flight_wall:.2f} s wall -> {flown / flight_wall:.1f}x; "
-          f"companion cpu {float(cpu.group(1)):.2f} s ({100 * float(cpu.group(1)) / flight_wall:.0f} % of the wall time)")
-    print(f"telemetry-to-setpoint (lockstep, {lat.size} steps): median {np.median(lat):.3f} ms, "
+    print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
+    runs = [run(["--lockstep"], [], "lockstep") for _ in range(max(1, args.repeat))]
+    fig = {k: [r[2][k] for r in runs] for k in runs[0][2]}
+    sim = fig["sim"][0]
+    print(f"lockstep paper mission, {len(runs)} runs, {sim:.1f} s simulated:")
+    print(f"  real-time factor including start-up: {spread(fig['rtf_total'])} x (wall {spread(fig['wall'])} s, "
+          f"of it before the flight {spread(fig['startup_wall'])} s)")
+    print(f"  real-time factor of the flight loop: {spread(fig['rtf_flight'])} x")
+    print(f"  CPU of both processes per simulated second, start-up included: "
+          f"{spread(1e3 * np.array(fig['cpu_per_sim_s_total']))} ms; the companion's in flight: "
+          f"{spread(1e3 * np.array(fig['companion_cpu_per_sim_s_flight']))} ms, the mock's after its start-up: "
+          f"{spread(1e3 * np.array(fig['mock_cpu_per_sim_s']))} ms")
+    lat = np.concatenate([r[1]["latency_ms"] for r in runs])
+    print(f"  telemetry-to-setpoint ({lat.size} steps): median {np.median(lat):.3f} ms, "
           f"p99 {np.percentile(lat, 99):.3f} ms, max {np.max(lat):.3f} ms")
     if not args.skip_realtime:
-        f, sim, lat, cpu = run([], ["--rate", "100"], "real time")
-        print(f"real time at 100 Hz: {lat.size} steps in {sim:.1f} s; telemetry-to-setpoint median "
+        f, c, _ = run([], ["--rate", "100"], "real time")
+        lat = c["latency_ms"]
+        found = re.search(r"cpu ([\d.]+) s in ([\d.]+) s", f.stdout)
+        print(f"real time at 100 Hz: {lat.size} steps; telemetry-to-setpoint median "
               f"{np.median(lat):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms; companion cpu "
-              f"{float(cpu.group(1)):.2f} s over {float(cpu.group(2)):.2f} s = "
-              f"{100 * float(cpu.group(1)) / float(cpu.group(2)):.1f} % of one core")
+              f"{float(found.group(1)):.2f} s over {float(found.group(2)):.2f} s = "
+              f"{100 * float(found.group(1)) / float(found.group(2)):.1f} % of one core")
     return 0
 
 

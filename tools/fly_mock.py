@@ -44,10 +44,10 @@ def companion_config(path: Path, msmc: str = "", base: Path | None = None, fligh
     return path
 
 
-DISCARD_PORT = 9      # where a mock link sends until a client has spoken to it (nothing listens there)
+NO_REMOTE = 0         # a mock link with this remote port sends nothing until a client has spoken to it
 
 
-def start_mock_process(args, stdout, onboard_remote: int = DISCARD_PORT, timeout: float = 60.0):
+def start_mock_process(args, stdout, onboard_remote: int = NO_REMOTE, timeout: float = 60.0):
     """``python -m sitl_mock`` on free local ports it binds itself: (process, {"gcs": port, "onboard": port}).
 
     No port is picked before the process binds it, so no other process can take it in between.
@@ -56,7 +56,7 @@ def start_mock_process(args, stdout, onboard_remote: int = DISCARD_PORT, timeout
     port_file = Path(tempfile.mkstemp(prefix="sitl_mock_ports_", suffix=".json")[1])
     port_file.unlink()
     proc = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", "0", "--onboard-port", "0",
-                             "--gcs-remote-port", str(DISCARD_PORT), "--onboard-remote-port", str(onboard_remote),
+                             "--gcs-remote-port", str(NO_REMOTE), "--onboard-remote-port", str(onboard_remote),
                              "--port-file", str(port_file), *args],
                             cwd=REPO, stdout=stdout, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     deadline = time.monotonic() + timeout
