@@ -4,7 +4,16 @@
 tcp, serial with baud), always speaks MAVLink 2 with the common dialect, drops
 packets it cannot decode, and hands every message sent and received, plus
 log-only messages (controller signals, operator lines), to a tlog writer hook.
-One ``send_*``/``log_*`` function per message.
+One ``send_*``/``log_*`` function per message; the ones sent at the control rate
+(SET_ATTITUDE_TARGET, DEBUG_FLOAT_ARRAY) and the telemetry received at it (ODOMETRY)
+go through ``companion.codec``, the rest through pymavlink.
+
+Received bytes are framed by ``codec.Parser`` (per datagram on UDP, so a cut-off frame
+never damages the next datagram). On UDP the link answers one peer: the address given
+(udpout), or the address the autopilot's heartbeat came from (udpin, ``latch_peer``).
+Frames from any other address are counted and handed to ``on_foreign``, never routed,
+and nothing is sent back to them (pymavlink's udpin would send to every address it
+ever heard from).
 """
 
 from __future__ import annotations
@@ -12,11 +21,15 @@ from __future__ import annotations
 import math
 import os
 import select
+import socket
 import time
 from typing import Callable, Iterator
 
 os.environ.setdefault("MAVLINK20", "1")
+os.environ.setdefault("MAVLINK_DIALECT", "common")   # mavutil would load every dialect ("all") at import
 from pymavlink import mavutil  # noqa: E402
+
+from companion import codec  # noqa: E402
 
 mavutil.set_dialect("common")
 mavlink = mavutil.mavlink
@@ -48,13 +61,32 @@ class MavLink:
         self.mav = self.conn.mav
         self.mav.robust_parsing = True
         self._log_encoder = mavlink.MAVLink(None, source_system, source_component)
+        self._log_seq = 0
         self.tlog = tlog
-        self.bad_packets = 0
         self.received = 0
         self.sent = 0
+        self.send_errors = 0
         self.target_system = 1
         self.target_component = MAV_COMP_ID_AUTOPILOT1
         self.mav.set_send_callback(self._on_send)
+        self._udp = isinstance(self.conn, mavutil.mavudp)
+        self._udp_server = self._udp and self.conn.udp_server
+        self.parser = codec.Parser(stream=not self._udp)
+        self.decoder = codec.Decoder()
+        self.undecodable = 0
+        self.foreign = 0                      # frames from an address other than the peer's (ignored)
+        self.on_foreign: Callable | None = None
+        self.peer: tuple[str, int] | None = None
+        self._last_address: tuple[str, int] | None = None
+        if self._udp and not self._udp_server:
+            host, port = self.conn.destination_addr
+            try:
+                self.peer = (socket.gethostbyname(host), int(port))
+            except OSError as exc:
+                self.conn.close()
+                raise LinkError(f"cannot open {url!r}: {exc}") from None
+        if self._udp_server:
+            self.conn.write = self._write_udp_server     # pymavlink's own sends (heartbeat, commands) too
 
     # -- identity ---------------------------------------------------------------------------
     def set_source(self, system: int, component: int) -> None:
@@ -67,6 +99,23 @@ class MavLink:
     def set_target(self, system: int, component: int) -> None:
         self.target_system = system
         self.target_component = component
+
+    def latch_peer(self) -> None:
+        """Answer only the address the message just received came from (the autopilot's), on a UDP server."""
+        if self._udp_server and self._last_address is not None:
+            self.peer = self._last_address
+
+    @property
+    def bad_packets(self) -> int:
+        """Bytes, frames and messages dropped as undecodable (``drop_counts`` by kind)."""
+        return self.parser.dropped + self.undecodable
+
+    @property
+    def drop_counts(self) -> dict[str, int]:
+        """What was dropped before routing, by kind (codec.DROP_KINDS), non-zero ones only."""
+        counts = dict(self.parser.counts)
+        counts[codec.UNDECODABLE] += self.undecodable
+        return {k: v for k, v in counts.items() if v}
 
     @property
     def local_address(self) -> tuple[str, int] | None:
@@ -99,23 +148,70 @@ class MavLink:
         except (OSError, ValueError):
             time.sleep(min(timeout, 0.001))
 
-    def receive(self) -> Iterator:
-        """Every message waiting now; undecodable packets are counted and dropped."""
-        while True:
+    def _read(self) -> bytes | None:
+        """One datagram (UDP) or what the stream has (serial, TCP); None when nothing is waiting."""
+        if self._udp:
             try:
-                msg = self.conn.recv_msg()
-            except Exception:  # a corrupt packet or a transient socket error
-                self.bad_packets += 1
-                continue
-            if msg is None:
+                data, address = self.conn.port.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return None
+            except OSError:             # e.g. ICMP port unreachable reported on a udpout socket
+                return None
+            self._last_address = address
+            return data
+        try:
+            data = self.conn.recv(4096)
+        except Exception:  # pymavlink's serial and TCP transports raise their own kinds
+            return None
+        return bytes(data) if data else None
+
+    def receive(self) -> Iterator:
+        """Every message waiting now from the peer; undecodable input is counted and dropped."""
+        while True:
+            data = self._read()
+            if data is None:
                 return
-            if msg.get_type() == "BAD_DATA":
-                self.bad_packets += 1
-                continue
-            self.received += 1
-            if self.tlog is not None:
-                self.tlog(time.time_ns() // 1000 & ~3, msg.get_msgbuf())
-            yield msg
+            frames = self.parser.feed(data)
+            address = self._last_address
+            foreign = self._udp and self.peer is not None and address != self.peer
+            if self._udp_server and self.peer is None:
+                self.conn.last_address = address
+            for msg_id, frame, header in frames:
+                msg = self.decoder.decode(msg_id, frame, header)
+                if msg is None:
+                    self.undecodable += 1
+                    continue
+                if foreign:
+                    self.foreign += 1
+                    if self.on_foreign is not None:
+                        self.on_foreign(msg)
+                    continue
+                self.received += 1
+                if self.tlog is not None:
+                    self.tlog(time.time_ns() // 1000 & ~3, frame)
+                yield msg
+
+    def _write_udp_server(self, buf) -> None:
+        """A udpin link sends to its peer only (before it is latched: the last address heard)."""
+        address = self.peer or self.conn.last_address
+        if address is None:
+            return
+        try:
+            self.conn.port.sendto(buf, address)
+        except OSError:
+            self.send_errors += 1
+
+    def _send_frame(self, frame: bytes) -> None:
+        """A frame packed by ``companion.codec``: on the wire and in the log."""
+        self.conn.write(frame)
+        self.sent += 1
+        if self.tlog is not None:
+            self.tlog(time.time_ns() // 1000 | 1, frame)
+
+    def _next_seq(self) -> int:
+        seq = self.mav.seq
+        self.mav.seq = (seq + 1) & 0xFF
+        return seq
 
     def _on_send(self, msg) -> None:
         self.sent += 1
@@ -143,9 +239,10 @@ class MavLink:
         if not (math.isfinite(roll_rate) and math.isfinite(pitch_rate) and math.isfinite(yaw_rate)
                 and 0.0 <= thrust <= 1.0):
             return False
-        self.mav.set_attitude_target_send(time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component,
-                                          ATTITUDE_IGNORE, IDENTITY_QUATERNION, roll_rate, pitch_rate,
-                                          yaw_rate, thrust)
+        mav = self.mav
+        self._send_frame(codec.pack_set_attitude_target(
+            self._next_seq(), mav.srcSystem, mav.srcComponent, time_boot_ms & 0xFFFFFFFF, self.target_system,
+            self.target_component, ATTITUDE_IGNORE, IDENTITY_QUATERNION, roll_rate, pitch_rate, yaw_rate, thrust))
         return True
 
     def send_command_long(self, command: int, params: tuple, confirmation: int = 0) -> None:
@@ -168,7 +265,11 @@ class MavLink:
 
     def log_debug_float_array(self, time_usec: int, name: str, array_id: int, data) -> None:
         """DEBUG_FLOAT_ARRAY (58 floats) into the log only."""
-        self._log(mavlink.MAVLink_debug_float_array_message(time_usec, name.encode()[:10], array_id, data))
+        if self.tlog is not None:
+            enc = self._log_encoder
+            self._log_seq = (self._log_seq + 1) & 0xFF
+            self.tlog(time.time_ns() // 1000 | 1, codec.pack_debug_float_array(
+                self._log_seq, enc.srcSystem, enc.srcComponent, time_usec, name.encode()[:10], array_id, data))
 
     def log_named_value_float(self, time_boot_ms: int, name: str, value: float) -> None:
         self._log(mavlink.MAVLink_named_value_float_message(time_boot_ms & 0xFFFFFFFF, name.encode()[:10], value))

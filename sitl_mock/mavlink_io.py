@@ -1,6 +1,9 @@
 """MAVLink I/O of the mock: UDP links with PX4's address latching, fault injection, and
 one encoder function per outgoing message. The only module that encodes or decodes MAVLink.
 
+Frames are split and checked by ``companion.codec`` (one datagram at a time); ODOMETRY goes
+out and SET_ATTITUDE_TARGET comes in through its generated codec, everything else through
+pymavlink. Every message sent takes the link's next sequence number, as PX4's do.
 Times are simulation seconds; outgoing timestamps are derived from them.
 """
 
@@ -14,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
+
+from companion import codec
 
 MAX_DATAGRAM = 2048
 SETPOINT_IDS = (mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
@@ -61,6 +66,8 @@ class Link:
         self.latched = False
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        self.parser = codec.Parser()
+        self.decoder = codec.Decoder()
         self.faults = faults or Faults()
         self.inbox: deque = deque()
         self.outbox: deque = deque()
@@ -83,24 +90,18 @@ class Link:
         self.sock.close()
 
     def _parse(self, data: bytes) -> list:
-        mav = self.mav
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        try:
-            msgs = mav.parse_buffer(data) or []
-        except Exception:
-            self.counters["malformed"] += 1
-            return []
+        counts, c = self.parser.counts, self.counters
+        bad_crc, dropped = counts[codec.BAD_CRC], self.parser.dropped
         good = []
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                key = "bad_crc" if "CRC" in str(getattr(m, "reason", "")).upper() else "malformed"
-                self.counters[key] += 1
+        for msg_id, frame, header in self.parser.feed(data):
+            msg = self.decoder.decode(msg_id, frame, header)
+            if msg is None:
+                c["malformed"] += 1
             else:
-                good.append(m)
-        if mav.buf_len() > 0:
-            self.counters["malformed"] += 1
+                good.append(msg)
+        c["bad_crc"] += counts[codec.BAD_CRC] - bad_crc
+        if self.parser.dropped - dropped > counts[codec.BAD_CRC] - bad_crc:
+            c["malformed"] += 1
         return good
 
     def receive(self, now: float) -> list:
@@ -134,21 +135,42 @@ class Link:
             out.append(self.inbox.popleft()[1])
         return out
 
-    def send(self, msg, now: float) -> None:
-        """Encode and send ``msg`` now or after the link's latency, subject to loss/blackout."""
+    def _withheld(self, now: float) -> bool:
+        """True if a message sent now is not sent: nowhere to send, blackout or simulated loss."""
         if self.remote is None:
             self.counters["unaddressed"] += 1
-            return
+            return True
         f = self.faults
         if f.blackouts and f.blacked_out(now):
             self.counters["blacked_out"] += 1
-            return
+            return True
         if f.loss_out > 0.0 and f.rng.random() < f.loss_out:
             self.counters["dropped_out"] += 1
+            return True
+        return False
+
+    def _next_seq(self) -> int:
+        seq = self.mav.seq
+        self.mav.seq = (seq + 1) & 0xFF
+        return seq
+
+    def send(self, msg, now: float) -> None:
+        """Encode (pymavlink) and send ``msg`` now or after the link's latency, subject to loss/blackout."""
+        if self._withheld(now):
             return
         data = msg.pack(self.mav)
-        if f.latency > 0.0:
-            self.outbox.append((now + f.latency, data))
+        self._next_seq()
+        self._deliver(data, now)
+
+    def send_packed(self, pack, now: float, *fields) -> None:
+        """Send a message of ``companion.codec`` (``pack`` = its packer, ``fields`` in pymavlink's order)."""
+        if self._withheld(now):
+            return
+        self._deliver(pack(self._next_seq(), self.mav.srcSystem, self.mav.srcComponent, *fields), now)
+
+    def _deliver(self, data: bytes, now: float) -> None:
+        if self.faults.latency > 0.0:
+            self.outbox.append((now + self.faults.latency, data))
             return
         self._sendto(data)
 
@@ -233,10 +255,10 @@ def send_odometry(link: Link, now: float, pos, q, vel, omega, pos_var: float, ve
     for k, idx in enumerate((0, 6, 11, 15, 18, 20)):
         pose_cov[idx] = pos_var if k < 3 else att_var
         vel_cov[idx] = vel_var if k < 3 else att_var
-    link.send(link.mav.odometry_encode(
-        boot_us(now), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_NED, pos[0], pos[1], pos[2],
-        [q[0], q[1], q[2], q[3]], vel[0], vel[1], vel[2], omega[0], omega[1], omega[2], pose_cov, vel_cov, 0,
-        mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100), now)
+    link.send_packed(codec.pack_odometry, now,
+                     boot_us(now), mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_NED, pos[0], pos[1], pos[2],
+                     (q[0], q[1], q[2], q[3]), vel[0], vel[1], vel[2], omega[0], omega[1], omega[2], pose_cov, vel_cov,
+                     0, mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
 
 
 def send_highres_imu(link: Link, now: float, accel, gyro, mag, pressure_hpa: float, altitude: float):
