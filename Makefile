@@ -6,6 +6,7 @@ PY := $(VENV)/bin/python
 .PHONY: setup demo test bench clean
 
 setup: $(VENV)/.installed
+	@$(PY) -m companion.jit ensure || echo "(the kernels run under numba's JIT instead)"
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,4 +24,4 @@ bench: setup
 	$(PY) tools/bench.py
 
 clean:
-	rm -rf $(VENV) demo_output logs
+	rm -rf $(VENV) demo_output logs companion/_kernels*.so companion/_kernels_tables.py

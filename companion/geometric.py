@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from numba import njit
+from companion.jit import njit
 
 from companion import config
 from companion.config import param

@@ -15,7 +15,7 @@ called from other compiled code.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from companion.jit import njit
 
 EPS = 1e-12
 

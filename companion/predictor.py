@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from companion.jit import njit
 
 from companion.mrp import mrp_integrate, mrp_to_dcm
 from companion.state import VehicleState

@@ -7,7 +7,7 @@ normalised as PX4's control allocation sees them (torque -1..1, collective 0..1)
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from companion.jit import njit
 
 from companion.cascade import (RATE_GAIN_SIZE, RATE_STATE_SIZE, RG_D, RG_DGYRO_HZ, RG_FF,  # noqa: F401
                                RG_I, RG_LIM, RG_P, RG_YAW_TQ_HZ, RS_INT)

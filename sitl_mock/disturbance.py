@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from companion.jit import njit
 
 NONE, PAPER, WIND = 0, 1, 2
 MODELS = ("none", "paper", "wind", "gusts")

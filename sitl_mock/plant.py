@@ -11,7 +11,7 @@ MRP between steps.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from companion.jit import njit
 
 from companion.mrp import mrp_to_dcm, yaw_of_dcm
 from sitl_mock.disturbance import Disturbance, disturbance_into
