@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,9 @@ from companion.system import (AutopilotStatus, CommandSender, ConsistentVelocity
                               set_mode_params)
 
 EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
+LOG_BYTES_PER_STEP = 800       # a control step's records in the .tlog (about 610 measured at 100 Hz), with room
+LOG_MARGIN_BYTES = 8 << 20     # beside the flight's own records
+HOME_WAIT_S = 3.0
 
 
 @dataclass
@@ -58,6 +62,7 @@ class Options:
     config_file: str = "config/companion.toml"
     log_level: str = "info"
     log_file: bool = False
+    repeat: int = 1
 
 
 class Companion:
@@ -85,6 +90,7 @@ class Companion:
         self.live: LiveStream | None = None
         self._requested_attitude_position = source == "attitude_position"
         self._telemetry_requested_at = math.inf
+        self._log_failure_handled = False
 
     # -- output ----------------------------------------------------------------------------
     def say(self, text: str, log: bool = True, level: int = logging.INFO) -> None:
@@ -110,6 +116,7 @@ class Companion:
             self.commands = CommandSender(self.link, self.cfg.link.command_timeout, self.cfg.link.command_retries)
             self.router = MessageRouter(self.link, self.status, self.telemetry, self.commands, self.timesync,
                                         self._on_heartbeat, self._on_statustext)
+            self.link.on_foreign = self.router.foreign
             if self.opt.live_udp is not None:
                 self.live = LiveStream(self.opt.live_udp)
             code = self._run()
@@ -133,10 +140,20 @@ class Companion:
         self.step.warm_up(self.flight)
         if not self._wait_heartbeat():
             return EXIT_ABORTED
+        if self._occupied():
+            return EXIT_ABORTED
+        airborne = self.status.armed
+        if airborne and not self.opt.dry_run and not self.opt.yes and not self._confirm(airborne):
+            self.say(f"the vehicle is armed in {self.status.mode}, in the air: not taking it over without --yes or the "
+                     "operator's confirmation (a take-over holds it where it is, then lands it there)",
+                     level=logging.WARNING)
+            return EXIT_ABORTED
         self._request_telemetry(time.monotonic())
         if not self._wait_ready():
             return EXIT_ABORTED
-        problems = self._preflight_report()
+        if airborne and not self.opt.dry_run:
+            self._wait_home()
+        problems = self._preflight_report(airborne)
         if problems:
             for p in problems:
                 self.say(f"check failed: {p}", level=logging.WARNING)
@@ -144,18 +161,40 @@ class Companion:
         if self.opt.dry_run:
             self.say("dry run: checks passed, no control sent")
             return EXIT_OK
-        if not self.opt.yes and not self._confirm():
+        if not airborne and not self.opt.yes and not self._confirm(airborne):
             self.say("not confirmed by the operator")
             return EXIT_ABORTED
+        if not self._log_ready():
+            return EXIT_ABORTED
         self.interrupts.install()
+        code = self._fly(airborne)
+        for number in range(2, self.opt.repeat + 1):
+            if code != EXIT_OK:
+                break
+            self.say(f"mission {number} of {self.opt.repeat}")
+            self.flight = FlightSequence(self.mission, self.cfg, self.status)
+            self.step.stats = type(self.step.stats)()
+            if not self._wait_ready():
+                return EXIT_ABORTED
+            problems = self._preflight_report(False)
+            if problems:
+                for p in problems:
+                    self.say(f"check failed: {p}", level=logging.WARNING)
+                return EXIT_ABORTED
+            code = self._fly(False)
+        return code
+
+    def _fly(self, airborne: bool) -> int:
+        """One flight from the ready state (a take-over if ``airborne``) to its end, and its summary."""
         now = time.monotonic()
         self.flight.last_state_wall = now
-        self._handle(self.flight.start(now), now)
+        self._handle(self.flight.take_over(self.status.home, now) if airborne else self.flight.start(now), now)
         cpu_start, wall_start = time.process_time(), time.monotonic()
         code = self._loop()
         for line in report.summary_lines(self.flight, self.step, self.telemetry, self.link.bad_packets,
                                          self.timesync, time.process_time() - cpu_start,
-                                         time.monotonic() - wall_start, self.log_path):
+                                         time.monotonic() - wall_start, self.log_path,
+                                         self.link.drop_counts, self.router.ignored):
             self.say(line, log=True)
         return code
 
@@ -173,6 +212,7 @@ class Companion:
             self.link.wait(0.05)
             for msg in self.link.receive():
                 if is_autopilot_heartbeat(msg):
+                    self.link.latch_peer()
                     self.status.on_heartbeat(msg, time.monotonic())
                     self.link.set_target(self.status.system, self.status.component)
                     if self.opt.sysid is None:
@@ -188,6 +228,66 @@ class Companion:
                  f"{self.cfg.link.heartbeat_timeout:g} s: is the vehicle connected and the address right?",
                  level=logging.ERROR)
         return False
+
+    def _occupied(self) -> bool:
+        """True (and says so) if another offboard controller flies the vehicle: it stays armed in OFFBOARD.
+
+        Armed in OFFBOARD means setpoints reach PX4 from someone (without them PX4 falls back after
+        COM_OF_LOSS_T). A companion that died leaves it so only until that fallback; one that flies
+        keeps it so. Nothing but our heartbeat is sent while watching.
+        """
+        st = self.status
+        if not (st.armed and st.in_offboard):
+            return False
+        wait = self.cfg.flight.takeover_wait
+        self.say(f"the vehicle is armed in OFFBOARD: watching for {wait:g} s whether another offboard controller "
+                 "flies it")
+        deadline = time.monotonic() + wait
+        next_hb = 0.0
+        while time.monotonic() < deadline:
+            now = time.monotonic()
+            if now >= next_hb:
+                self.link.send_heartbeat()
+                next_hb = now + 1.0
+            self.link.wait(0.05)
+            for msg in self.link.receive():
+                self.router.route(msg, time.monotonic())
+            if not (st.armed and st.in_offboard):
+                self.say(f"PX4 fell back to {st.mode}: no other offboard controller")
+                return False
+        self.say(f"refused: the vehicle is still armed in OFFBOARD after {wait:g} s, so another offboard controller "
+                 "is flying it; two controllers must never fly one vehicle", level=logging.ERROR)
+        return True
+
+    def _wait_home(self) -> None:
+        """PX4's home position (the ground of a landing after a take-over): requested, waited for briefly."""
+        if self.status.home is not None:
+            return
+        now = time.monotonic()
+        self.commands.send("request home", mavlink2.MAV_CMD_REQUEST_MESSAGE, (mavlink2.MAVLINK_MSG_ID_HOME_POSITION,),
+                           now)
+        deadline = now + HOME_WAIT_S
+        while self.status.home is None and time.monotonic() < deadline:
+            self._pass(0.02)
+
+    def _log_ready(self) -> bool:
+        """The flight log can take the flight: space for it, and what it holds so far is on the disk."""
+        steps = self.opt.rate * self.flight.trajectory.duration * self.opt.repeat
+        need = steps * LOG_BYTES_PER_STEP + LOG_MARGIN_BYTES
+        try:
+            free = shutil.disk_usage(self.log_path.parent).free
+        except OSError as exc:
+            free, why = 0, str(exc)
+        else:
+            why = f"{free / 1e6:.1f} MB free, the flight needs about {need / 1e6:.1f} MB"
+        if free < need:
+            self.say(f"refusing to arm: no room for the flight log in {self.log_path.parent} ({why})",
+                     level=logging.ERROR)
+            return False
+        if not self.tlog.sync():
+            self.say(f"refusing to arm: {self.tlog.error}", level=logging.ERROR)
+            return False
+        return True
 
     def _request_telemetry(self, now: float) -> None:
         """SET_MESSAGE_INTERVAL for what the loop flies on (and caps the rest); nothing in a dry run."""
@@ -218,7 +318,8 @@ class Companion:
                  f"(rejected: {self.telemetry.rejected or 'none'})", level=logging.ERROR)
         return False
 
-    def _preflight_report(self) -> list[str]:
+    def _preflight_report(self, airborne: bool) -> list[str]:
+        """Print the vehicle and the mission; the problems that stop the flight (or the take-over, if ``airborne``)."""
         st, s = self.status, self.telemetry.state
         self.say(f"vehicle: system {st.system}, type {st.vehicle_type}, mode {st.mode}, "
                  f"{'ARMED' if st.armed else 'disarmed'}, landed_state {st.landed_state}, "
@@ -229,16 +330,32 @@ class Companion:
         self.say(f"mission: {m.name}, {self.flight.trajectory.duration:.1f} s, up to {top:.1f} m above its "
                  f"ground, anchored at the vehicle's position; rate {self.opt.rate:g} Hz")
         problems = []
-        if st.armed:
-            problems.append("the vehicle is already armed; the companion only starts a flight from the ground")
-        if st.landed_state not in (0, LANDED_STATE_ON_GROUND):
-            problems.append(f"the vehicle is not on the ground (landed_state {st.landed_state})")
+        if airborne:
+            height = f"{st.home[2] - s.position[2]:.1f} m above home" if st.home is not None else "height unknown"
+            self.say(f"the vehicle is ARMED in {st.mode} (landed_state {st.landed_state}, {height}): a take-over "
+                     f"holds it where it is for {self.cfg.flight.takeover_hold:g} s, then lands it there",
+                     level=logging.WARNING)
+            if st.home is None:
+                problems.append("no HOME_POSITION from PX4: the ground to land on is unknown, not taking over")
+            if self.opt.repeat > 1:
+                problems.append("--repeat flies missions from the ground; the vehicle is in the air")
+        else:
+            if st.landed_state not in (0, LANDED_STATE_ON_GROUND):
+                problems.append(f"the vehicle is not on the ground (landed_state {st.landed_state})")
+        if self.router.other_controller is not None:
+            sysid, compid = self.router.other_controller
+            problems.append(f"another offboard controller (system {sysid}, component {compid}) sends setpoints on "
+                            "this link; two controllers must never fly one vehicle")
         if st.autopilot != mavlink2.MAV_AUTOPILOT_PX4:
             problems.append(f"autopilot type {st.autopilot} is not PX4 ({mavlink2.MAV_AUTOPILOT_PX4})")
         return problems
 
-    def _confirm(self) -> bool:
+    def _confirm(self, airborne: bool) -> bool:
         st = self.status
+        if airborne:
+            return self.operator.confirm(
+                f"System {st.system} is in the air in {st.mode}. Take it over in OFFBOARD, hold it where it is for "
+                f"{self.cfg.flight.takeover_hold:g} s, then land it there? [y/N] ")
         return self.operator.confirm(
             f"Fly mission '{self.mission.name}' on system {st.system} (mode {st.mode}) in OFFBOARD "
             f"with body-rate setpoints? The vehicle will arm and take off. [y/N] ")
@@ -266,6 +383,9 @@ class Companion:
             self.commands.poll(now)
             self._collect_results(now)
             self.tlog.maybe_flush(now)
+            if self.tlog.error is not None and not self._log_failure_handled:
+                self._log_failure_handled = True
+                self._handle(self.flight.log_failed(self.tlog.error, now), now)
         return int(self.flight.exit_code)
 
     def _pass(self, timeout: float) -> None:

@@ -61,6 +61,16 @@ def _baud(text: str) -> int:
     return value
 
 
+def _repeat(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of missions in [1, 100000], got {text!r}") from None
+    if not 1 <= value <= 100_000:
+        raise argparse.ArgumentTypeError(f"must be in [1, 100000], got {text}")
+    return value
+
+
 def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -92,6 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="flight controller (default msmc, the paper's; the others are baselines)")
     p.add_argument("--latency-compensation", type=_latency, default=None, metavar="auto|off|SECONDS",
                    help="predict the state over the link latency (default: [link] of the config)")
+    p.add_argument("--repeat", type=_repeat, default=1, metavar="N",
+                   help="fly the mission N times, landing and disarming between them (default 1)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
                    help="least severe lines shown and written (default info)")
@@ -106,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         from companion.app import Companion, Options
         from companion.config import ConfigError
         from companion.controllers import companion_controller
+        from companion.flightlog import LogError
         from companion.link import LinkError
         from companion.mission import load_mission
         from companion.settings import DEFAULT_PATH, load_settings
@@ -127,12 +140,16 @@ def main(argv: list[str] | None = None) -> int:
     options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=args.log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
                       live_udp=args.live_udp, quiet=args.quiet, log_level=args.log_level, log_file=args.log_file,
+                      repeat=args.repeat,
                       config_file=str(args.config) if args.config else f"{DEFAULT_PATH} (default)")
     app = Companion(options, cfg, controller, mission)
     try:
         return app.run()
     except LinkError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except LogError as exc:
+        print(f"companion: error: --log-dir: {exc}; refusing to fly without a log", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("companion: interrupted", file=sys.stderr)

@@ -9,6 +9,10 @@ setpoints), ``setpoint_kind`` and ``reference(t)``.
 Phases: waiting -> ready -> streaming -> offboard_requested -> arming -> takeoff ->
 mission -> landing -> landed (thrust cut) -> disarming -> done; aborts go to
 ``aborting`` (PX4 asked for Hold/Land, no more setpoints) or straight to done.
+
+A vehicle already in the air is taken over (``take_over``, docs/companion.md "Taking over"):
+the controller's setpoints hold it where it is from the very first one, PX4 is switched to
+OFFBOARD (it is armed already), and after ``flight.takeover_hold`` it lands there.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from enum import Enum, StrEnum
 import numpy as np
 
 from companion.mission import Mission
-from companion.mrp import mrp_to_dcm
+from companion.mrp import mrp_to_dcm, yaw_of_dcm
 from companion.px4 import Mode, mavlink2
 from companion.settings import CompanionConfig
 from companion.state import Reference, VehicleState
@@ -163,6 +167,7 @@ class FlightSequence:
         self._arm_sent = False
         self._texts: deque = deque(maxlen=16)         # (wall s, text) of PX4's warnings and errors
         self._refused: tuple[str, float] | None = None   # (what, wall s) waiting for PX4's reason
+        self.taking_over = False
 
     # -- helpers ---------------------------------------------------------------------------
     def _set_phase(self, phase: Phase, actions: list, event: str | None = None) -> None:
@@ -202,7 +207,7 @@ class FlightSequence:
     @property
     def setpoint_kind(self) -> SetpointKind:
         """What the next setpoint is, from the phase."""
-        if self.phase in FLYING:
+        if self.phase in FLYING or (self.taking_over and self.phase in (Phase.STREAMING, Phase.OFFBOARD_REQUESTED)):
             return SetpointKind.CONTROL
         if self.phase == Phase.LANDED:
             return SetpointKind.CUT
@@ -228,6 +233,56 @@ class FlightSequence:
         self.streaming = True
         self._stream_start_t = self.t_last
         self._set_phase(Phase.STREAMING, actions, "streaming")
+        return actions
+
+    def take_over(self, home, now: float) -> list:
+        """Take over the vehicle in the air (the operator confirmed, or --yes): hold here, then land here.
+
+        ``home``: PX4's home position [m, NED], the ground of the landing and the geofence's origin.
+        Every setpoint from the first is the controller's (an idle one would cut the thrust of a
+        flying vehicle); the hold lasts ``flight.takeover_hold`` from the moment PX4 is in OFFBOARD.
+        """
+        actions: list = []
+        if self.phase != Phase.READY or self.state is None:
+            return actions
+        fl = self.cfg.flight
+        here = self.state.position.copy()
+        yaw = float(yaw_of_dcm(mrp_to_dcm(self.state.sigma)))
+        self.home = np.array(home, dtype=float)
+        self.ground_z = float(self.home[2])
+        self.trajectory = Trajectory([Hold(here, fl.takeover_hold, yaw, phase=Phase.MISSION)]
+                                     + landing_segments(here, self.ground_z, yaw, fl.land_speed))
+        self.t0 = self.t_last
+        self.taking_over = True
+        self.streaming = True
+        self._stream_start_t = self.t_last
+        self._set_phase(Phase.STREAMING, actions, "streaming (taking over: holding here, then landing here)")
+        return actions
+
+    def _took_over(self, actions: list) -> None:
+        """PX4 is in OFFBOARD with our setpoints: the hold starts now, where the vehicle was taken over."""
+        self.t0 = self.t_last
+        actions.append(Action(ActionKind.EVENT, "offboard"))
+        self._set_phase(Phase.MISSION, actions, Phase.MISSION)
+
+    def log_failed(self, why: str, now: float) -> list:
+        """The flight log cannot be written: never arm without it; in flight, land under control here."""
+        actions: list = []
+        if self.exit_code is not None:
+            return actions
+        self.result_code = 1
+        if self.phase in (Phase.TAKEOFF, Phase.MISSION):
+            actions.append(Action(ActionKind.WARN, f"{why}: landing under control here"))
+            self.reason = "flight log failed in flight"
+            self._controlled_landing(actions)
+        elif self.phase in (Phase.LANDING, Phase.LANDED, Phase.DISARMING, Phase.ABORTING):
+            actions.append(Action(ActionKind.WARN, f"{why}: the landing goes on"))
+            self.reason = self.reason or "flight log failed in flight"
+        else:
+            if self._arm_sent or self.status.armed:
+                actions.append(Action(ActionKind.COMMAND, Command.DISARM))
+            actions.append(Action(ActionKind.WARN, f"{why}: refusing to arm without a flight log"))
+            return self._finish(1, "flight log not writable", actions)
         return actions
 
     def interrupt(self, now: float) -> list:
@@ -287,6 +342,12 @@ class FlightSequence:
             return actions
         if self._refused is not None:
             return actions
+        if self.taking_over and self.phase in (Phase.STREAMING, Phase.OFFBOARD_REQUESTED) and st.in_offboard:
+            if st.armed:
+                self._took_over(actions)
+                return actions
+            actions.append(Action(ActionKind.WARN, "the vehicle disarmed before the takeover"))
+            return self._finish(1, "disarmed before the takeover", actions)
         if self.phase == Phase.OFFBOARD_REQUESTED and st.in_offboard:
             self._set_phase(Phase.ARMING, actions, "offboard")
             self._arming_wall, self._arming_t, self._arm_sent = now, self.t_last, False
@@ -306,7 +367,8 @@ class FlightSequence:
             return self._finish(1, "disarmed by the vehicle", actions)
         if self.phase in (Phase.LANDED, Phase.DISARMING) and not st.armed:
             actions.append(Action(ActionKind.EVENT, "disarmed"))
-            return self._finish(self.result_code, self.reason or "mission completed", actions)
+            done = "taken over and landed" if self.taking_over else "mission completed"
+            return self._finish(self.result_code, self.reason or done, actions)
         if self.phase == Phase.ABORTING:
             reached = st.is_mode(self._abort_mode)
             if self._abort_wait_disarm:
@@ -457,6 +519,12 @@ class FlightSequence:
             if now - self._refused[1] > REASON_AFTER_S:
                 return self._end_refused("no reason given", actions)
             return actions
+        if self.phase == Phase.ABORTING:
+            hb_age = now - st.last_heartbeat if st.last_heartbeat is not None else math.inf
+            if hb_age > self.cfg.link.heartbeat_lost:
+                actions.append(Action(ActionKind.WARN, f"no autopilot heartbeat for {hb_age:.1f} s: the autopilot "
+                                                      "is gone, exiting"))
+                return self._finish(1, f"{self.reason}; then no autopilot heartbeat", actions)
         if self.phase in STREAMING_PHASES:
             age = now - self.last_state_wall if self.last_state_wall is not None else math.inf
             hb_age = now - st.last_heartbeat if st.last_heartbeat is not None else math.inf

@@ -15,6 +15,7 @@ operator lines are STATUSTEXT. All of these come from our own system/component.
 from __future__ import annotations
 
 import math
+import os
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -58,34 +59,75 @@ def control_columns() -> list[str]:
     return cols
 
 
+class LogError(OSError):
+    """The flight log cannot be created (one line: the path and the reason)."""
+
+
 class TlogWriter:
-    """Buffered .tlog writer: ``write(usec, packet)``, ``maybe_flush()`` (>= 1 Hz), ``close()``."""
+    """Buffered .tlog writer: ``write(usec, packet)``, ``maybe_flush()`` (>= 1 Hz), ``sync()``, ``close()``.
+
+    A log that cannot be created raises ``LogError``. A write that fails later (disk full, file size
+    limit) sets ``error`` (one line) and ends the writing; the caller decides (the companion never
+    arms without a log, and lands when it loses it in flight).
+    """
 
     def __init__(self, path: str | Path, flush_period: float = 0.5):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("wb", buffering=1 << 16)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = self.path.open("wb", buffering=1 << 16)
+        except OSError as exc:
+            raise LogError(f"cannot create the flight log {self.path}: {exc.strerror or exc}") from None
         self._flush_period = flush_period
         self._last_flush = time.monotonic()
         self.records = 0
+        self.error: str | None = None
+
+    def _fail(self, exc: OSError) -> None:
+        self.error = f"cannot write the flight log {self.path}: {exc.strerror or exc}"
+        fh, self._fh = self._fh, None
+        try:
+            fh.close()
+        except OSError:
+            pass
 
     def write(self, usec: int, packet: bytes) -> None:
         if self._fh is None:
             return
-        self._fh.write(usec.to_bytes(8, "big"))
-        self._fh.write(packet)
+        try:
+            self._fh.write(usec.to_bytes(8, "big"))
+            self._fh.write(packet)
+        except OSError as exc:
+            self._fail(exc)
+            return
         self.records += 1
 
     def maybe_flush(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
         if self._fh is not None and now - self._last_flush >= self._flush_period:
-            self._fh.flush()
+            try:
+                self._fh.flush()
+            except OSError as exc:
+                self._fail(exc)
             self._last_flush = now
+
+    def sync(self) -> bool:
+        """Write everything so far through to the disk; False (and ``error``) if that failed."""
+        if self._fh is not None:
+            try:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+            except OSError as exc:
+                self._fail(exc)
+        return self.error is None
 
     def close(self) -> None:
         if self._fh is not None:
-            self._fh.flush()
-            self._fh.close()
+            try:
+                self._fh.flush()
+                self._fh.close()
+            except OSError as exc:
+                self._fail(exc)
             self._fh = None
 
 

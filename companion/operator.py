@@ -30,14 +30,14 @@ def level_of_severity(severity: int) -> int:
 
 
 class _Elapsed(logging.Formatter):
-    """``[   1.23] message``: seconds since the program started, as the operator lines always were."""
+    """``[   1.23] message``: seconds since the program started (monotonic: a wall-clock jump does not show)."""
 
     def __init__(self, t0: float):
         super().__init__()
         self.t0 = t0
 
     def format(self, record: logging.LogRecord) -> str:
-        return f"[{record.created - self.t0:7.2f}] {record.getMessage()}"
+        return f"[{time.monotonic() - self.t0:7.2f}] {record.getMessage()}"
 
 
 class Operator:
@@ -52,7 +52,7 @@ class Operator:
         self._handlers: list[logging.Handler] = []
         if not quiet:
             console = logging.StreamHandler(sys.stdout)
-            console.setFormatter(_Elapsed(time.time()))
+            console.setFormatter(_Elapsed(time.monotonic()))
             self._add(console)
         self.log_file = log_file
 

@@ -46,8 +46,10 @@ def status_line(flight: FlightSequence, step: ControlStep) -> str | None:
 
 
 def summary_lines(flight: FlightSequence, step: ControlStep, telemetry: Telemetry, bad_packets: int,
-                  timesync: TimeSync, cpu_s: float, wall_s: float, log_path: Path) -> list[str]:
-    """Error per phase, setpoints and latency, telemetry rejects, time sync, CPU, result and log."""
+                  timesync: TimeSync, cpu_s: float, wall_s: float, log_path: Path,
+                  dropped: dict[str, int] | None = None, ignored: dict[str, int] | None = None) -> list[str]:
+    """Error per phase, setpoints and latency, telemetry rejects, input dropped (``dropped``: undecodable,
+    by kind) and ignored (``ignored``: decoded but not for us, by kind), time sync, CPU, result and log."""
     lines = ["summary:", f"  {'phase':<10} {'steps':>6} {'rms [m]':>9} {'max [m]':>9}"]
     for phase, n, rms, mx in step.stats.table():
         lines.append(f"  {phase:<10} {n:>6d} {rms:9.4f} {mx:9.4f}")
@@ -58,6 +60,10 @@ def summary_lines(flight: FlightSequence, step: ControlStep, telemetry: Telemetr
                      f"{np.median(lat):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms")
     lines.append(f"  telemetry accepted {telemetry.accepted}, rejected {telemetry.rejected_total} "
                  f"{telemetry.rejected or ''}; undecodable packets {bad_packets}")
+    if dropped:
+        lines.append("  undecodable input: " + ", ".join(f"{kind} {n}" for kind, n in dropped.items()))
+    if ignored:
+        lines.append("  ignored messages: " + ", ".join(f"{kind} {n}" for kind, n in sorted(ignored.items())))
     if timesync.rtt_ns is not None:
         lines.append(f"  timesync: offset {timesync.offset_ns * 1e-9:.6f} s, "
                      f"round trip {timesync.rtt_ns * 1e-6:.3f} ms")

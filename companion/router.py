@@ -3,10 +3,18 @@
 Telemetry, heartbeats, landed state, command acks and STATUSTEXT count only from the
 autopilot (its system and component); TIMESYNC replies only if they answer our requests.
 Commands addressed to us get UNSUPPORTED; broadcast ones (PX4's gimbal manager) are ignored.
+
+What is ignored is counted by kind (``ignored``, printed in the summary): messages from
+another address or system, commands or acks for someone else, commands with non-finite
+parameters, setpoints from another sender (another offboard controller on the link: also
+``other_controller``), heartbeats of other onboard controllers, parameter requests (the companion has none),
+and heartbeats that claim to be another autopilot on the vehicle's system id: the identity
+seen at connect (component, autopilot and vehicle type) stays the autopilot's.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable
 
@@ -14,6 +22,21 @@ from companion.px4 import mavlink2
 from companion.system import AutopilotStatus, CommandSender, Telemetry, TimeSync, is_autopilot_heartbeat
 
 STATE_MESSAGES = ("ODOMETRY", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED")
+SETPOINT_MESSAGES = ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
+                     "SET_ACTUATOR_CONTROL_TARGET")
+PARAMETER_MESSAGES = ("PARAM_SET", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_EXT_SET")
+COMMAND_PARAMS = {"COMMAND_LONG": ("param1", "param2", "param3", "param4", "param5", "param6", "param7"),
+                  "COMMAND_INT": ("param1", "param2", "param3", "param4", "z")}
+
+# Kinds of ignored messages.
+FROM_ANOTHER_ADDRESS = "from another address"
+FROM_ANOTHER_SYSTEM = "from another system"
+NOT_FOR_US = "addressed to someone else"
+NON_FINITE_COMMAND = "command with non-finite parameters"
+FOREIGN_SETPOINT = "setpoint from another sender"
+PARAMETER_REQUEST = "parameter request"
+CONFLICTING_AUTOPILOT = "heartbeat of another autopilot on the system"
+OTHER_ONBOARD_CONTROLLER = "heartbeat of another onboard controller on the system"
 
 
 class StatusTextAssembler:
@@ -54,6 +77,43 @@ class MessageRouter:
         self.on_heartbeat = on_heartbeat
         self.on_statustext = on_statustext
         self.statustext = StatusTextAssembler()
+        self.ignored: dict[str, int] = {}
+        self.other_controller: tuple[int, int] | None = None     # (system, component) of another setpoint sender
+
+    def _ignore(self, kind: str) -> bool:
+        self.ignored[kind] = self.ignored.get(kind, 0) + 1
+        return False
+
+    def foreign(self, msg) -> None:
+        """A message from an address other than the autopilot's: counted by kind, never acted on."""
+        self._ignore(FROM_ANOTHER_ADDRESS)
+        kind = self._hostile_kind(msg)
+        if kind is not None:
+            self._ignore(kind)
+
+    def _hostile_kind(self, msg) -> str | None:
+        """The kind of a message the companion must never act on, or None."""
+        kind = msg.get_type()
+        if kind in SETPOINT_MESSAGES:
+            return FOREIGN_SETPOINT
+        if kind in PARAMETER_MESSAGES:
+            return PARAMETER_REQUEST
+        if kind in COMMAND_PARAMS:
+            us = self.link.source
+            if (msg.target_system, msg.target_component) != us:
+                return NOT_FOR_US
+            if not all(math.isfinite(getattr(msg, name)) for name in COMMAND_PARAMS[kind]):
+                return NON_FINITE_COMMAND
+        if kind == "HEARTBEAT":
+            st = self.status
+            if st.heartbeats and msg.get_srcSystem() == st.system:
+                if msg.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER:
+                    return OTHER_ONBOARD_CONTROLLER
+                claims_autopilot = msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID and msg.type != mavlink2.MAV_TYPE_GCS
+                if claims_autopilot and (msg.get_srcComponent(), msg.autopilot, msg.type) != (
+                        st.component, st.autopilot, st.vehicle_type):
+                    return CONFLICTING_AUTOPILOT
+        return None
 
     def route(self, msg, now: float) -> bool:
         kind = msg.get_type()
@@ -61,7 +121,12 @@ class MessageRouter:
         status = self.status
         from_autopilot = src_sys == status.system and src_comp == status.component
         if kind in STATE_MESSAGES:
-            return from_autopilot and self.telemetry.update(msg)
+            return self.telemetry.update(msg) if from_autopilot else self._ignore(FROM_ANOTHER_SYSTEM)
+        hostile = self._hostile_kind(msg)
+        if hostile is not None:
+            if hostile == FOREIGN_SETPOINT:
+                self.other_controller = (src_sys, src_comp)
+            return self._ignore(hostile)
         if kind == "HEARTBEAT":
             if from_autopilot and is_autopilot_heartbeat(msg):
                 before = status.mode
@@ -70,11 +135,16 @@ class MessageRouter:
         elif kind == "EXTENDED_SYS_STATE":
             if from_autopilot:
                 status.landed_state = msg.landed_state
+        elif kind == "HOME_POSITION":
+            if from_autopilot and all(math.isfinite(v) for v in (msg.x, msg.y, msg.z)):
+                status.home = (float(msg.x), float(msg.y), float(msg.z))
         elif kind == "COMMAND_ACK":
             us = self.link.source
             ours = msg.target_system in (0, us[0]) and msg.target_component in (0, us[1])
             if from_autopilot and ours:
                 self.commands.on_ack(msg, now)
+            elif not ours:
+                self._ignore(NOT_FOR_US)
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
                 if from_autopilot:
@@ -86,8 +156,6 @@ class MessageRouter:
                 text = self.statustext.add(msg)
                 if text is not None:
                     self.on_statustext(msg, text)
-        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
-            us = self.link.source
-            if msg.target_system == us[0] and msg.target_component == us[1]:
-                self.link.send_command_ack(msg.command, mavlink2.MAV_RESULT_UNSUPPORTED, src_sys, src_comp)
+        elif kind in COMMAND_PARAMS:          # addressed to us, finite (see _hostile_kind)
+            self.link.send_command_ack(msg.command, mavlink2.MAV_RESULT_UNSUPPORTED, src_sys, src_comp)
         return False

@@ -110,6 +110,9 @@ class Flight:
     thrust_cut: float = param(0.5, 0.0, 5.0, doc="thrust ramp-down after touch-down, s of autopilot time")
     disarm_timeout: float = param(5.0, 0.5, 60.0, doc="wait for the heartbeat to show disarmed, s")
     abort_timeout: float = param(60.0, 1.0, 600.0, doc="wait for a PX4 landing after an abort, s")
+    takeover_hold: float = param(3.0, 0.0, 60.0, doc="a vehicle taken over in the air holds this long, then lands, s")
+    takeover_wait: float = param(3.0, 0.5, 30.0,
+                                 doc="an armed vehicle still in OFFBOARD after this long is someone else's, s wall")
 
 
 @dataclass(frozen=True)

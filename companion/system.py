@@ -44,6 +44,7 @@ class AutopilotStatus:
     landed_state: int = 0
     last_heartbeat: float | None = None
     heartbeats: int = 0
+    home: tuple[float, float, float] | None = None     # HOME_POSITION x, y, z [m, local NED]
 
     def on_heartbeat(self, msg, now: float) -> bool:
         """Record a heartbeat; True if mode or arming changed."""

@@ -73,7 +73,8 @@ class Link:
         self.outbox: deque = deque()
         self.setpoints_received = 0
         self.counters = dict(datagrams=0, messages=0, bad_crc=0, malformed=0, oversized=0, dropped_in=0,
-                             dropped_out=0, blacked_out=0, sent=0, send_errors=0, unaddressed=0)
+                             dropped_out=0, blacked_out=0, sent=0, send_errors=0, unaddressed=0,
+                             foreign_setpoints=0)
 
     @property
     def silent(self) -> bool:
@@ -128,7 +129,12 @@ class Link:
             for m in self._parse(data):
                 c["messages"] += 1
                 if m.get_msgId() in SETPOINT_IDS:
-                    self.setpoints_received += 1
+                    # Only the client's own setpoints pace the lockstep clock; PX4 obeys anyone's (so does
+                    # the flight stack), but a second sender must not drive the simulation's time.
+                    if addr == self.remote and m.target_system in (self.mav.srcSystem, 0):
+                        self.setpoints_received += 1
+                    else:
+                        c["foreign_setpoints"] += 1
                 self.inbox.append((now + f.latency, m))
         out = []
         while self.inbox and self.inbox[0][0] <= now + 1e-12:

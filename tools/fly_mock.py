@@ -117,17 +117,21 @@ class Flight:
         return float(np.sqrt(np.mean(e * e))), float(np.max(e))
 
 
+COMPANION = (sys.executable, "-m", "companion.cli")
+
+
 def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple = ("--lockstep",),
         companion_args: list[str] | tuple = (), log_dir: Path | None = None, timeout: float = 240.0,
-        during=None, connect: str = "udpin") -> Flight:
+        during=None, connect: str = "udpin", program: list[str] | tuple = COMPANION) -> Flight:
     """Start the mock and the companion, wait for the companion to exit, stop the mock.
 
     ``during(proc_companion, ports)`` (optional) runs while the companion flies; ``ports`` has the
-    companion's UDP port ("onboard", udpin only), the mock's ("mock_gcs", "mock_onboard") and the
-    mock's output file ("mock_log"). ``connect``: "udpin" (the companion listens on a port it
+    companion's UDP port ("onboard", udpin only), the mock's ("mock_gcs", "mock_onboard"), the
+    mock's output file ("mock_log") and its process ("mock"). ``connect``: "udpin" (the companion listens on a port it
     binds, and the mock sends there, like PX4 SITL to 14540) or "udpout" (the companion sends to
     the mock's port first; needed with ``--latency`` in lockstep, whose first heartbeat waits for
-    the clock to start).
+    the clock to start). ``program``: the companion's command line before its options (e.g. under
+    ``prlimit``, or a wrapper script).
     """
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="companion_logs_"))
     mock_log = tempfile.NamedTemporaryFile(prefix="mock_", suffix=".log", delete=False)
@@ -135,8 +139,7 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     mock = comp = None
     head = []
     try:
-        command = [sys.executable, "-m", "companion.cli", "--mission", mission, "--yes", "--log-dir", str(log_dir),
-                   *companion_args, "--connect"]
+        command = [*program, "--mission", mission, "--yes", "--log-dir", str(log_dir), *companion_args, "--connect"]
         if connect == "udpin":
             # The companion binds a free port and says which; the mock then sends there (as PX4 to 14540).
             comp = subprocess.Popen(command + ["udpin:127.0.0.1:0"], cwd=REPO, stdout=subprocess.PIPE,
@@ -157,7 +160,7 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         if during is not None and mock is not None:
             during(comp, {"onboard": companion_port, "mock_gcs": ports["gcs"], "mock_onboard": ports["onboard"],
-                          "mock_log": Path(mock_log.name)})
+                          "mock_log": Path(mock_log.name), "mock": mock})
         try:
             out, err = comp.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
