@@ -108,6 +108,7 @@ def _make_packer(cls):
     scope = {"_pack": cls.unpacker.pack, "_header": _HEADER.pack, "_crc_pack": _CRC.pack, "_crc16": _crc16}
     exec(compile(source, f"<codec pack {cls.msgname}>", "exec"), scope)  # noqa: S102 (generated from pymavlink's tables)
     pack = scope["pack"]
+    pack.msg_id = cls.id
     pack.__doc__ = f"{cls.msgname} as one MAVLink 2 frame (fields as pymavlink's {cls.msgname.lower()}_encode)."
     return pack
 
@@ -141,7 +142,8 @@ def _make_decoder(cls):
 # The hot messages: sent (PACKED) or received (PARSED) once per control period by the companion or the mock.
 PACKED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_target_message,
           mavlink2.MAVLink_debug_float_array_message)
-PARSED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_target_message)
+PARSED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_target_message,
+          mavlink2.MAVLink_debug_float_array_message)
 PACK = {cls.id: _make_packer(cls) for cls in PACKED}
 _PARSE = {cls.id: _make_decoder(cls)[1] for cls in PARSED}
 pack_odometry = PACK[mavlink2.MAVLINK_MSG_ID_ODOMETRY]

@@ -98,8 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds per lockstep period, a multiple of 0.002 (0.01)")
     p.add_argument("--lockstep-grace", type=_number(0.0005, 10.0), default=0.05,
                    help="wall seconds to wait for a setpoint before advancing anyway (0.05)")
-    p.add_argument("--lockstep-spin", type=_number(0.0, 0.1), default=0.0002,
-                   help="wall seconds of busy polling for a setpoint before blocking (0.0002)")
+    p.add_argument("--lockstep-spin", type=_number(0.0, 0.1), default=0,
+                   help="wall seconds of busy polling for a setpoint before blocking (0: block at once)")
     p.add_argument("--seed", type=_number(0, 2 ** 31 - 1, int), default=0, help="seed of noise, gusts, losses")
     p.add_argument("--quiet", action="store_true", help="no state-change lines on stdout")
     p.add_argument("--loss", type=_number(0.0, 1.0), default=0.0, help="fraction of datagrams lost both ways")

@@ -72,6 +72,8 @@ class Link:
         self.inbox: deque = deque()
         self.outbox: deque = deque()
         self.setpoints_received = 0
+        self.frame_ids: frozenset = frozenset()   # messages sent once per lockstep period (the client's frames)
+        self.frames_lost = 0                      # of those, dropped by the simulated loss
         self.counters = dict(datagrams=0, messages=0, bad_crc=0, malformed=0, oversized=0, dropped_in=0,
                              dropped_out=0, blacked_out=0, sent=0, send_errors=0, unaddressed=0,
                              foreign_setpoints=0)
@@ -123,25 +125,27 @@ class Link:
                 c["oversized"] += 1
                 continue
             f = self.faults
-            if f.loss_in > 0.0 and f.rng.random() < f.loss_in:
+            lost = f.loss_in > 0.0 and f.rng.random() < f.loss_in
+            if lost:
                 c["dropped_in"] += 1
-                continue
             for m in self._parse(data):
-                c["messages"] += 1
                 if m.get_msgId() in SETPOINT_IDS:
                     # Only the client's own setpoints pace the lockstep clock; PX4 obeys anyone's (so does
-                    # the flight stack), but a second sender must not drive the simulation's time.
+                    # the flight stack), but a second sender must not drive the simulation's time. One the
+                    # simulated loss drops still paces it: the client did answer (no wall-clock grace).
                     if addr == self.remote and m.target_system in (self.mav.srcSystem, 0):
                         self.setpoints_received += 1
                     else:
                         c["foreign_setpoints"] += 1
-                self.inbox.append((now + f.latency, m))
+                if not lost:
+                    c["messages"] += 1
+                    self.inbox.append((now + f.latency, m))
         out = []
         while self.inbox and self.inbox[0][0] <= now + 1e-12:
             out.append(self.inbox.popleft()[1])
         return out
 
-    def _withheld(self, now: float) -> bool:
+    def _withheld(self, now: float, msg_id: int = -1) -> bool:
         """True if a message sent now is not sent: nowhere to send, blackout or simulated loss."""
         if self.remote is None:
             self.counters["unaddressed"] += 1
@@ -152,6 +156,8 @@ class Link:
             return True
         if f.loss_out > 0.0 and f.rng.random() < f.loss_out:
             self.counters["dropped_out"] += 1
+            if msg_id in self.frame_ids:
+                self.frames_lost += 1
             return True
         return False
 
@@ -162,7 +168,7 @@ class Link:
 
     def send(self, msg, now: float) -> None:
         """Encode (pymavlink) and send ``msg`` now or after the link's latency, subject to loss/blackout."""
-        if self._withheld(now):
+        if self._withheld(now, msg.id):
             return
         data = msg.pack(self.mav)
         self._next_seq()
@@ -170,7 +176,7 @@ class Link:
 
     def send_packed(self, pack, now: float, *fields) -> None:
         """Send a message of ``companion.codec`` (``pack`` = its packer, ``fields`` in pymavlink's order)."""
-        if self._withheld(now):
+        if self._withheld(now, pack.msg_id):
             return
         self._deliver(pack(self._next_seq(), self.mav.srcSystem, self.mav.srcComponent, *fields), now)
 

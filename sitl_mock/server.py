@@ -27,7 +27,7 @@ from sitl_mock.streams import Streams
 from sitl_mock.vehicle import Vehicle
 
 TICK = 0.002
-LOCKSTEP_SPIN = 0.0002    # s of busy polling for the setpoint before blocking (a longer spin starves a busy machine)
+LOCKSTEP_SPIN = 0.0       # s of busy polling for the setpoint before blocking: any spin starved the loaded 2-core machine
 PHYSICS_DT = 0.001
 EARTH_RADIUS = 6371000.0
 MAG_NED = np.array((0.21, 0.015, 0.43))
@@ -126,6 +126,7 @@ class MockServer:
         self._last_report = None
         self.running = True
         self.cpu_start = None
+        self.graces = 0
         self.noise = self.vehicle.sensors
         self.has_noise = any(v > 0.0 for v in (self.noise.gyro_noise, self.noise.accel_noise,
                                                 self.noise.position_noise, self.noise.velocity_noise,
@@ -335,6 +336,9 @@ class MockServer:
             extra_ok = all(v == 0 or not math.isfinite(v) for v in (p[2], p[3])) and (p[6] == 0)
             ok = extra_ok and math.isfinite(p[1]) and self.streams[link.name].set_interval(msg_id, p[1], t)
             result = fsm.ACCEPTED if ok else fsm.FAILED
+            if ok:
+                period = self.opt.lockstep_period + 1e-9
+                link.frame_ids = frozenset(m for m, iv in self.streams[link.name].intervals.items() if iv <= period)
         elif command == CMD_GET_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
             mio.send_message_interval(link, t, msg_id & 0xFFFF, self.streams[link.name].interval_us(msg_id))
@@ -457,17 +461,24 @@ class MockServer:
             self.poll_input()
         self._emit_telemetry()
         consumed = sum(link.setpoints_received for link in self.links)
+        lost_seen = 0
         while self.running and self.t < self.opt.duration:
             start = time.monotonic()
             deadline = start + grace
             spin_until = start + self.opt.lockstep_spin
-            while True:
+            lost = sum(link.frames_lost for link in self.links)
+            while lost == lost_seen:           # a frame the simulated loss dropped gets no answer: no wait
                 self.poll_input()
                 received = sum(link.setpoints_received for link in self.links)
                 now = time.monotonic()
                 if received > consumed or now >= deadline:
+                    self.graces += received <= consumed
                     break
                 self.wait(0.0 if now < spin_until else deadline - now)
+            else:
+                self.poll_input()
+                received = sum(link.setpoints_received for link in self.links)
+            lost_seen = lost
             consumed = received
             for _ in range(ticks_per_period):
                 self.tick()
@@ -479,7 +490,9 @@ class MockServer:
     def cpu_line(self) -> str:
         """Simulated time and the CPU the loop used (after the warm-up), for the exit line."""
         cpu = time.process_time() - self.cpu_start if self.cpu_start is not None else 0.0
-        return f"simulated {self.t:.2f} s; cpu {cpu:.2f} s after start-up, {time.process_time():.2f} s in all"
+        return (f"simulated {self.t:.2f} s; cpu {cpu:.2f} s after start-up, {time.process_time():.2f} s in all"
+                + (f"; lockstep periods advanced without a setpoint after the grace: {self.graces}"
+                   if self.opt.lockstep else ""))
 
 
 def warm_up(vehicle: Vehicle) -> None:
