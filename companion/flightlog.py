@@ -131,6 +131,43 @@ class TlogWriter:
             self._fh = None
 
 
+def read_control(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(autopilot time [s], records [n, DEBUG_ARRAY_SIZE]) of every control step in a .tlog, in order.
+
+    Fast (companion.codec, no pymavlink): hours of flight read in seconds. A log cut off by a killed
+    process reads up to its last whole record.
+    """
+    from companion import codec
+    data = Path(path).read_bytes()
+    decoder = codec.Decoder()
+    times, rows = [], []
+    i, n = 0, len(data)
+    array_id = mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
+    name = CONTROL_ARRAY_NAME.encode()
+    while i + 8 + codec.HEADER_V1 <= n:
+        j = i + 8
+        magic, length = data[j], data[j + 1]
+        if magic == codec.MAGIC_V2:
+            header = codec.HEADER_V2
+            size = header + length + 2 + (codec.SIGNATURE_LEN if data[j + 2] & codec.IFLAG_SIGNED else 0)
+            msg_id = data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16) if j + header <= n else -1
+        elif magic == codec.MAGIC_V1:
+            header = codec.HEADER_V1
+            size = header + length + 2
+            msg_id = data[j + 5]
+        else:
+            break                                 # not a tlog record: the file is damaged from here on
+        if j + size > n:
+            break
+        if msg_id == array_id:
+            msg = decoder.decode(msg_id, data[j:j + size], header)
+            if msg.name == name and msg.array_id == CONTROL_ARRAY_ID:
+                times.append(msg.time_usec * 1e-6)
+                rows.append(msg.data)
+        i = j + size
+    return np.array(times), np.array(rows, dtype=np.float64).reshape(-1, DEBUG_ARRAY_SIZE)
+
+
 def new_log_path(log_dir: str | Path) -> Path:
     """LOG_DIR/<UTC timestamp>.tlog, unique within the directory."""
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H-%M-%S.%fZ")

@@ -82,6 +82,7 @@ class MavLink:
             host, port = self.conn.destination_addr
             try:
                 self.peer = (socket.gethostbyname(host), int(port))
+                self.conn.port.bind(("0.0.0.0", 0))     # the port the first send would pick, known now
             except OSError as exc:
                 self.conn.close()
                 raise LinkError(f"cannot open {url!r}: {exc}") from None

@@ -1,0 +1,83 @@
+"""The kernels built ahead of time (companion/jit.py) against numba's JIT, which stays the reference:
+the same flight to the last bit that matters, numba never imported when the build is used, and a
+call the build has no types for refused rather than computed on the wrong memory."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import jit
+
+REPO = Path(__file__).resolve().parent.parent
+needs_build = pytest.mark.skipif(not jit.AHEAD_OF_TIME, reason="no up-to-date ahead-of-time build "
+                                 "(make setup builds it; python -m companion.jit build)")
+
+FLIGHT = """
+import json, sys
+import numpy as np
+from companion.controllers import make_controller
+from companion.mission import load_mission
+from sitl_mock.disturbance import Disturbance
+from sitl_mock.inprocess import fly
+from sitl_mock.plant import Plant
+from sitl_mock.vehicle import load_vehicle
+from companion import jit
+vehicle = load_vehicle("sih")
+out = {"aot": jit.AHEAD_OF_TIME, "numba": "numba" in sys.modules}
+for name in ("msmc", "cascade", "geometric"):
+    rec = fly(load_mission("circle"), make_controller(name, vehicle=vehicle, mass=0.8), Plant(vehicle, Disturbance("paper")),
+              duration=3.0)
+    out[name] = np.concatenate([rec.position.ravel(), rec.omega.ravel(), rec.thrust.ravel()]).tolist()
+out["numba_after"] = "numba" in sys.modules
+print(json.dumps(out))
+"""
+
+
+def _run(env_jit: bool) -> dict:
+    env = dict(os.environ, MSMC_JIT="1" if env_jit else "0")
+    done = subprocess.run([sys.executable, "-c", FLIGHT], cwd=REPO, capture_output=True, text=True, timeout=600,
+                          env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_numba_is_imported_only_through_companion_jit():
+    offenders = []
+    for folder in ("companion", "sitl_mock", "tools"):
+        for path in (REPO / folder).glob("*.py"):
+            if path.name == "jit.py":
+                continue
+            if re.search(r"^\s*(from numba\b|import numba\b)", path.read_text(), re.M):
+                offenders.append(str(path.relative_to(REPO)))
+    assert offenders == [], "import njit from companion.jit, so the ahead-of-time build covers it"
+
+
+@needs_build
+def test_ahead_of_time_flights_match_the_jit_and_never_import_numba():
+    built, reference = _run(env_jit=False), _run(env_jit=True)
+    assert built["aot"] and not built["numba"] and not built["numba_after"]
+    assert not reference["aot"] and reference["numba_after"]
+    for name in ("msmc", "cascade", "geometric"):
+        a, b = np.array(built[name]), np.array(reference[name])
+        assert a.shape == b.shape and a.size > 100
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=name)
+
+
+@needs_build
+def test_a_call_the_build_has_no_types_for_is_refused():
+    from companion import mrp
+    good = np.array([0.1, 0.2, 0.3])
+    assert np.allclose(mrp.cross(good, good), 0.0)
+    strided = np.arange(6.0)[::2]                      # any layout is fine: the exports take strides
+    assert np.allclose(mrp.cross(strided, np.array([0.0, 1.0, 0.0])), np.cross(strided, [0.0, 1.0, 0.0]))
+    for bad in (np.array([1, 2, 3]), np.eye(3), [0.1, 0.2, 0.3]):
+        with pytest.raises(TypeError, match="ahead of time"):
+            mrp.cross(bad, good)
