@@ -330,7 +330,9 @@ class Companion:
         self.say(f"mission: {m.name}, {self.flight.trajectory.duration:.1f} s, up to {top:.1f} m above its "
                  f"ground, anchored at the vehicle's position; rate {self.opt.rate:g} Hz")
         problems = []
-        if airborne:
+        if airborne and st.landed_state == LANDED_STATE_ON_GROUND:
+            problems.append("the vehicle is armed on the ground: disarm it first (PX4 also disarms it by itself)")
+        elif airborne:
             height = f"{st.home[2] - s.position[2]:.1f} m above home" if st.home is not None else "height unknown"
             self.say(f"the vehicle is ARMED in {st.mode} (landed_state {st.landed_state}, {height}): a take-over "
                      f"holds it where it is for {self.cfg.flight.takeover_hold:g} s, then lands it there",

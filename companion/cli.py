@@ -103,7 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latency-compensation", type=_latency, default=None, metavar="auto|off|SECONDS",
                    help="predict the state over the link latency (default: [link] of the config)")
     p.add_argument("--repeat", type=_repeat, default=1, metavar="N",
-                   help="fly the mission N times, landing and disarming between them (default 1)")
+                   help="fly the mission N times, landing and disarming between them; the controller's "
+                        "estimates carry over (default 1)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
                    help="least severe lines shown and written (default info)")

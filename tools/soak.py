@@ -59,6 +59,7 @@ class SoakResult:
     missions: int
     simulated_s: float
     wall_s: float
+    tail: str = ""                                        # the companion's last lines (why it ended)
     rss_mb: list = field(default_factory=list)            # at the end of each mission
     rss_trace: list = field(default_factory=list)         # (wall s, MB) every 5 s
     rms_m: list = field(default_factory=list)             # mission-phase RMS error per mission
@@ -136,7 +137,8 @@ def soak(sim_seconds: float, mission: str = "paper_takeoff_hover_land", rate: fl
                  ["--repeat", str(n), "--rate", f"{rate:g}", *companion_args], log_dir=log_dir, during=watch,
                  timeout=max(600.0, sim_seconds))
     done.set()
-    result = SoakResult(flight.returncode, n, 0.0, flight.wall_time, rss_at_end, trace)
+    result = SoakResult(flight.returncode, n, 0.0, flight.wall_time, "".join(lines[-25:]) + flight.stderr[-1000:],
+                        rss_at_end, trace)
     if flight.log_path is None:
         return result
     result.log_bytes = flight.log_path.stat().st_size
@@ -169,10 +171,14 @@ def main(argv=None) -> int:
     p.add_argument("--mission", default="paper_takeoff_hover_land")
     p.add_argument("--rate", type=float, default=100.0, help="control rate and lockstep frequency, Hz")
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    p.add_argument("--config", default=None, help="the companion's --config")
     args = p.parse_args(argv)
     print(f"soak: {args.hours:g} simulated hours of {args.mission} at {args.rate:g} Hz, load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
-    r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True)
+    r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True,
+             companion_args=("--config", args.config) if args.config else ())
+    if r.returncode != 0:
+        print(f"the companion ended with exit {r.returncode}:\n{r.tail}")
     print(f"exit {r.returncode}: {len(r.rms_m)} missions, {r.simulated_s / 3600:.2f} simulated hours in "
           f"{r.wall_s / 60:.1f} wall minutes ({r.simulated_s / max(r.wall_s, 1e-9):.1f}x real time)")
     print(f"log: {r.log_bytes / 1e6:.1f} MB, {r.log_bytes / max(r.control_steps, 1):.0f} bytes per control step, "
