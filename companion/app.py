@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.console import EXIT_FAILED as EXIT_ABORTED, EXIT_OK
 from companion.control_step import ControlStep
 from companion.controllers import Controller
 from companion.flight import Action, ActionKind, Command, FlightSequence, Phase, SetpointKind
@@ -38,11 +39,9 @@ from companion.system import (AutopilotStatus, CommandSender, ConsistentVelocity
                               TimeSync, FAST_UNUSED_STREAMS, LANDED_STATE_ON_GROUND, is_autopilot_heartbeat,
                               set_mode_params)
 
-EXIT_OK, EXIT_ABORTED, EXIT_USAGE = 0, 1, 2
 LOG_BYTES_PER_STEP = 800       # a control step's records in the .tlog (about 610 measured at 100 Hz), with room
 LOG_MARGIN_BYTES = 8 << 20     # beside the flight's own records
 HOME_WAIT_S = 3.0
-
 
 @dataclass
 class Options:
@@ -79,7 +78,7 @@ class Companion:
         self.telemetry = Telemetry(TelemetryLimits(tl.max_position, tl.max_speed, tl.max_rate), source,
                                    velocity_filter=ConsistentVelocity(tl.velocity_from_position_s))
         self.timesync = TimeSync()
-        self.step = ControlStep(controller, cfg, options.rate, self.timesync)
+        self.step = ControlStep(controller, cfg, options.rate, self.timesync, self.status)
         self.operator = Operator(options.quiet, options.log_level)
         self.interrupts = Interrupts()
         self.log_path = new_log_path(options.log_dir)
@@ -419,7 +418,7 @@ class Companion:
     def _on_fresh_state(self, arrival: float, now: float) -> None:
         t, state = self.telemetry.time, self.telemetry.state
         self._handle(self.flight.on_state(t, state, now), now)
-        if not self.flight.streaming or not self.step.due(t):
+        if not self.flight.streaming or not self.step.due(t, self.flight.setpoint_kind):
             return
         kind, sent = self.step.run(t, state, self.flight, arrival)
         if not sent:

@@ -21,19 +21,23 @@ from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, ControlRec
 from companion.predictor import StatePredictor
 from companion.settings import CompanionConfig
 from companion.state import VehicleState
-from companion.system import TimeSync
+from companion.system import AutopilotStatus, TimeSync
 
 LATENCY_SAMPLES = 1 << 16
 MAX_AUTO_HORIZON_S = 0.2   # a longer measured horizon is not trusted as latency
+GRAVITY = 9.81
 
 
 class ControlStep:
     """Controller, limits and thrust model between a state sample and the setpoint on the wire."""
 
-    def __init__(self, controller: Controller, cfg: CompanionConfig, rate: float, timesync: TimeSync):
+    def __init__(self, controller: Controller, cfg: CompanionConfig, rate: float, timesync: TimeSync,
+                 status: AutopilotStatus | None = None):
         self.controller = controller
+        self.position_target = getattr(controller, "position_target", False)
         self.cfg = cfg
         self.timesync = timesync
+        self.status = status or AutopilotStatus()
         self.link = None
         self.predictor = StatePredictor(rate_time_constant=cfg.rate_loop.time_constant)
         self.rate_max = np.radians(np.array(cfg.limits.rate_max_deg_s))
@@ -54,17 +58,21 @@ class ControlStep:
         mrp.warm_up()
         ref = flight.trajectory.sample(0.0)
         probe = VehicleState(ref.position.copy(), np.zeros(3), np.zeros(3), np.zeros(3))
-        self.controller.step(0.0, probe, ref)
-        self.controller.step(0.01, probe, ref)
+        if not self.position_target:
+            self.controller.step(0.0, probe, ref)
+            self.controller.step(0.01, probe, ref)
         self.controller.reset()
         self.cfg.thrust_model.to_normalised(10.0)
         self.predictor.record(0.0, np.zeros(3), 10.0)
         self.predictor.predict(probe, 0.0, 0.02, 1.0)
         self.predictor.clear()
 
-    def due(self, t: float) -> bool:
-        """True if a state at autopilot time t [s] gets a step (at most ``rate``, on autopilot time)."""
-        return t - self.t_last_step >= 0.75 * self.step_period
+    def due(self, t: float, kind: SetpointKind = SetpointKind.CONTROL) -> bool:
+        """True if a state at autopilot time t [s] gets a step (at most ``rate``, on autopilot time;
+        position targets for PX4's own control at the pace of ``px4_position``)."""
+        if t - self.t_last_step < 0.75 * self.step_period:
+            return False
+        return not (self.position_target and kind is SetpointKind.CONTROL) or self.controller.due(t)
 
     def model_mass(self) -> float:
         return model_mass(self.controller)
@@ -97,13 +105,17 @@ class ControlStep:
         rec = self.record
         rec.clear()
         omega_c = self.omega_c
-        if kind is SetpointKind.CONTROL:
-            thrust = self._control(t, state, flight)
+        if kind is SetpointKind.CONTROL and self.position_target:
+            thrust, sent = self._position_target(t, state, flight)
         else:
-            omega_c[:] = 0.0
-            thrust = self.last_thrust * flight.cut_fraction(t) if kind is SetpointKind.CUT else 0.0
-        sent = self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]), float(omega_c[2]),
-                                         thrust)
+            if kind is SetpointKind.CONTROL:
+                thrust = self._control(t, state, flight)
+            else:
+                omega_c[:] = 0.0
+                thrust = self.last_thrust * flight.cut_fraction(t) if kind is SetpointKind.CUT else 0.0
+            sent = self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]),
+                                             float(omega_c[2]), thrust)
+        flight.thrust = thrust if math.isfinite(thrust) else self.last_thrust
         latency = time.perf_counter() - arrival
         if sent:
             self.latencies[self.steps % LATENCY_SAMPLES] = latency
@@ -119,6 +131,28 @@ class ControlStep:
         rec.set("latency_ms", latency * 1e3)
         self.link.log_debug_float_array(int(t * 1e6), CONTROL_ARRAY_NAME, CONTROL_ARRAY_ID, rec.data)
         return kind, sent
+
+    def _position_target(self, t: float, state: VehicleState, flight: FlightSequence) -> tuple[float, bool]:
+        """PX4's own position control flies the reference: (PX4's thrust as it reports it, sent)."""
+        ref = flight.reference(t)
+        self.omega_c[:] = math.nan
+        sent = self.link.send_position_target(int(t * 1000), ref.position, ref.velocity, ref.acceleration,
+                                              ref.yaw, ref.yaw_rate)
+        reported = self.status.thrust_setpoint
+        self.last_thrust = (reported if math.isfinite(reported)
+                            else self.cfg.thrust_model.to_normalised(self.model_mass() * GRAVITY))
+        self._track(state, ref, flight)
+        return self.last_thrust, sent
+
+    def _track(self, state: VehicleState, ref, flight: FlightSequence) -> None:
+        """The position error of this step into the statistics, the reference into the record."""
+        err = state.position - ref.position
+        self.last_error = float(np.sqrt(err @ err))
+        self.stats.add(flight.phase, self.last_error)
+        rec = self.record
+        rec.set("pos_d", ref.position)
+        rec.set("vel_d", ref.velocity)
+        rec.set("yaw_d", ref.yaw)
 
     def _control(self, t: float, state: VehicleState, flight: FlightSequence) -> float:
         """The controller's setpoint into ``omega_c``; returns the normalised thrust."""
@@ -139,16 +173,11 @@ class ControlStep:
         self.predictor.record(t_effect, omega_c, self.cfg.thrust_model.to_newton(thrust))
         self.saturated = raw >= lim.thrust_max or bool(np.any(np.abs(out.omega_c) > self.rate_max))
         self.last_thrust = thrust
-        sig = out.signals
-        err = state.position - ref.position
-        self.last_error = float(np.sqrt(err @ err))
-        self.stats.add(flight.phase, self.last_error)
+        self._track(state, ref, flight)
         rec = self.record
-        rec.set("pos_d", ref.position)
-        rec.set("vel_d", ref.velocity)
-        for name in ("sigma_d", "s1", "s2", "s3", "s4", "m_hat", "xi_hat", "omega_d"):
-            rec.set(name, sig.get(name, math.nan))
+        rec.set("horizon_ms", horizon * 1e3)
+        for name in ("sigma_d", "s1", "s2", "s3", "s4", "m_hat", "xi_hat", "omega_d", "d_hat", "kv_hat"):
+            rec.set(name, out.signals.get(name, math.nan))
         rec.set("T_d", out.thrust)
-        rec.set("yaw_d", ref.yaw)
         rec.set("saturated", float(self.saturated))
         return thrust

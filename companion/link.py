@@ -37,6 +37,7 @@ mavlink = mavutil.mavlink
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 MAV_COMP_ID_AUTOPILOT1 = 1
 ATTITUDE_IGNORE = 128
+POSITION_TARGET_USE_ALL = 0      # type_mask: position, velocity, acceleration, yaw and yaw rate all used
 IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
 
 TlogHook = Callable[[int, bytes], None]
@@ -46,11 +47,34 @@ class LinkError(RuntimeError):
     """The connection string cannot be opened."""
 
 
+NETWORK_PREFIXES = ("udp:", "udpin:", "udpout:", "udpbcast:", "tcp:", "tcpin:")
+
+
+def _check_device(url: str) -> None:
+    """A connection string that is not a network address must name a serial device (a terminal):
+    pymavlink would open any other file as a log to replay."""
+    if url.startswith(NETWORK_PREFIXES):
+        return
+    try:
+        fd = os.open(url, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except (OSError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise LinkError(f"cannot open {url[:80]!r}: {reason} (expected udpin:HOST:PORT, udpout:, "
+                        f"tcp: or a serial device)") from None
+    try:
+        if not os.isatty(fd):
+            raise LinkError(f"cannot open {url[:80]!r}: not a serial device (expected udpin:HOST:PORT, "
+                            f"udpout:, tcp: or a serial device)")
+    finally:
+        os.close(fd)
+
+
 class MavLink:
     """A MAVLink 2 connection with a tlog hook and counters of dropped packets."""
 
     def __init__(self, url: str, source_system: int = 1, source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
                  baud: int = 57600, tlog: TlogHook | None = None):
+        _check_device(url)
         try:
             self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=source_system,
                                                    source_component=source_component, robust_parsing=True,
@@ -244,6 +268,21 @@ class MavLink:
         self._send_frame(codec.pack_set_attitude_target(
             self._next_seq(), mav.srcSystem, mav.srcComponent, time_boot_ms & 0xFFFFFFFF, self.target_system,
             self.target_component, ATTITUDE_IGNORE, IDENTITY_QUATERNION, roll_rate, pitch_rate, yaw_rate, thrust))
+        return True
+
+    def send_position_target(self, time_boot_ms: int, position, velocity, acceleration, yaw: float,
+                             yaw_rate: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, type_mask 0: position [m], velocity [m/s] and
+        acceleration [m/s^2] in NED, yaw [rad] and yaw rate [rad/s]; PX4's own position control flies it.
+
+        A target with a non-finite value is never sent: returns False.
+        """
+        values = (*position, *velocity, *acceleration, yaw, yaw_rate)
+        if not all(math.isfinite(float(v)) for v in values):
+            return False
+        self.mav.set_position_target_local_ned_send(
+            time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
+            POSITION_TARGET_USE_ALL, *(float(v) for v in values))
         return True
 
     def send_command_long(self, command: int, params: tuple, confirmation: int = 0) -> None:

@@ -25,12 +25,20 @@ def settings_lines(cfg: CompanionConfig, controller: Controller, config_file: st
                               f"action {fence.action}" if fence.enabled else "OFF"),
              f"  telemetry stale after {cfg.telemetry.stale_timeout:g} s, heartbeat lost after "
              f"{cfg.link.heartbeat_lost:g} s; latency compensation {cfg.link.latency_compensation}"
-             + (f" {cfg.link.latency_s:g} s" if cfg.link.latency_compensation == "fixed" else "")]
+             + (f" {cfg.link.latency_s:g} s" if cfg.link.latency_compensation == "fixed" else ""),
+             f"  PX4 rate loop: lag {cfg.rate_loop.time_constant:g} s after {cfg.rate_loop.delay:g} s; velocity "
+             f"from the position estimate below 1/{cfg.telemetry.velocity_from_position_s:g} s"]
     c = controller.config
     if controller.name == "msmc":
         lines.append(f"  controller msmc: m_hat0 {c.mass_initial:g} kg in [{c.mass_range[0]:g}, {c.mass_range[1]:g}], "
                      f"xi_hat0 {list(c.inertia_initial)} kg m^2, thrust limit {c.thrust_max:g} N, "
                      f"tilt limit {c.tilt_max_deg:g} deg")
+        lines.append(f"  gains k1 {c.k1:g} k2 {c.k2:g} k3 {c.k3:g} k4 {c.k4:g} c {c.c:g} eta1 {c.eta1:g} "
+                     f"delta {c.delta:g}; drag estimate {'on' if c.drag_estimation else 'off'}, "
+                     f"disturbance estimate {'on' if c.disturbance_estimation else 'off'}")
+    elif getattr(controller, "position_target", False):
+        lines.append(f"  controller {controller.name}: PX4's own position control flies the reference "
+                     f"(position targets every {controller.period:g} s)")
     else:
         lines.append(f"  controller {controller.name}: model mass {c.mass:g} kg, thrust limit {c.thrust_max:g} N")
     return lines

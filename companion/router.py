@@ -138,6 +138,9 @@ class MessageRouter:
         elif kind == "HOME_POSITION":
             if from_autopilot and all(math.isfinite(v) for v in (msg.x, msg.y, msg.z)):
                 status.home = (float(msg.x), float(msg.y), float(msg.z))
+        elif kind == "ATTITUDE_TARGET":
+            if from_autopilot:
+                status.thrust_setpoint = msg.thrust
         elif kind == "COMMAND_ACK":
             us = self.link.source
             ours = msg.target_system in (0, us[0]) and msg.target_component in (0, us[1])

@@ -42,6 +42,7 @@ class AutopilotStatus:
     mode: str = "UNKNOWN"
     armed: bool = False
     landed_state: int = 0
+    thrust_setpoint: float = math.nan      # normalised, from ATTITUDE_TARGET (PX4's own control's thrust)
     last_heartbeat: float | None = None
     heartbeats: int = 0
     home: tuple[float, float, float] | None = None     # HOME_POSITION x, y, z [m, local NED]

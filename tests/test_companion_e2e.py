@@ -12,7 +12,6 @@ import os
 import re
 import signal
 import socket
-import sys
 import time
 from pathlib import Path
 
@@ -20,9 +19,7 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
-
-from fly_mock import fly  # noqa: E402
+from companion.tools.fly_mock import fly  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -127,14 +124,15 @@ def test_thrust_scale_25_percent_off(tmp_path, companion_toml):
     assert np.nanmean(c["m_hat"][hover]) > 1.1
 
 
-def test_packet_loss_and_latency(tmp_path):
-    nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3"], [], log_dir=tmp_path / "n")
+def test_packet_loss_and_latency(tmp_path, companion_toml):
+    paper = str(companion_toml())
+    nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3"], ["--config", paper], log_dir=tmp_path / "n")
     nominal.load_control(tmp_path / "ncsv")
     # A lost frame or setpoint leaves the mock waiting for its grace; 30 ms is 30 times the companion's
     # step, so a busy machine does not make it advance without the setpoint of a frame that arrived.
     lossy = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.03", "--seed", "3", "--loss", "0.1",
                                                   "--latency", "0.01"],
-                ["--latency-compensation", "0.02"], log_dir=tmp_path / "l", connect="udpout")
+                ["--latency-compensation", "0.02", "--config", paper], log_dir=tmp_path / "l", connect="udpout")
     assert lossy.returncode == 0, lossy.stdout + lossy.stderr
     lossy.load_control(tmp_path / "lcsv")
     rms_nominal, _ = nominal.error_after(6.0)
@@ -143,10 +141,10 @@ def test_packet_loss_and_latency(tmp_path):
 
 
 @pytest.mark.parametrize("rate, latency", [(50, 0.02), (100, 0.01)])
-def test_circle_survives_link_latency(tmp_path, rate, latency):
+def test_circle_survives_link_latency(tmp_path, companion_toml, rate, latency):
     """The state predictor carries each sample over the round trip (2 x one-way latency)."""
     flight = fly("circle", ["--lockstep", "--lockstep-period", str(1.0 / rate), "--latency", str(latency)],
-                 ["--rate", str(rate), "--latency-compensation", str(2 * latency)],
+                 ["--rate", str(rate), "--latency-compensation", str(2 * latency), "--config", str(companion_toml())],
                  log_dir=tmp_path / "logs", connect="udpout")
     assert flight.returncode == 0, flight.stdout + flight.stderr
     flight.load_control(tmp_path / "csv")
@@ -266,3 +264,24 @@ def test_bad_config_exit_2_one_line(tmp_path, companion_toml):
                  timeout=60)
     assert flight.returncode == 2
     assert len(flight.stderr.strip().splitlines()) == 1 and "geofence.min/max" in flight.stderr
+
+
+def test_px4_position_flyer_hands_the_reference_to_px4(tmp_path):
+    """--controller px4_position: in flight only SET_POSITION_TARGET_LOCAL_NED (the reference, 50 Hz), body
+    rates only before arming and for the thrust cut; the same sequence ends disarmed."""
+    flight = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-period", "0.02"],
+                 ["--controller", "px4_position", "--rate", "50"], log_dir=tmp_path / "logs")
+    assert flight.returncode == 0, flight.stdout + flight.stderr
+    msgs = _tlog_messages(flight.log_path)
+    targets = [m for m in msgs if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert targets and all(m.type_mask == 0 and m.coordinate_frame == 1 and m.target_system == 1 for m in targets)
+    t = np.array([m.time_boot_ms for m in targets]) * 1e-3
+    assert np.median(np.diff(t)) == pytest.approx(0.02, abs=0.002)
+    c = flight.load_control(tmp_path / "csv")
+    flying = np.isin(c["phase_name"], ("takeoff", "mission", "landing"))
+    assert flying.sum() == len(targets)                     # one control record per target sent
+    first, last = (next(i for i, m in enumerate(msgs) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"),
+                   max(i for i, m in enumerate(msgs) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"))
+    assert not any(m.get_type() == "SET_ATTITUDE_TARGET" for m in msgs[first:last])
+    rms, _ = flight.error_after(6.0, phases=("mission",))
+    assert rms < 0.1                                         # PX4's (the mock's) position control holds the hover

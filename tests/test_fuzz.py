@@ -11,13 +11,10 @@ companion's summary, and never more often than it was sent where a kind maps one
 from __future__ import annotations
 
 import re
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
-
-from fuzz_mavlink import COMPANION_COUNTS, KINDS, RMS_BOUND, fuzzed_flight, heartbeat_gaps, summary_counts  # noqa: E402
+from companion.tools.fuzz_mavlink import (COMPANION_COUNTS, KINDS, RMS_BOUND, fuzzed_flight, heartbeat_gaps,
+                                          summary_counts)
 
 FRAMES = 10_000
 SEED = 20260

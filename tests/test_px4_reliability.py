@@ -29,11 +29,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
+from companion.tools import px4_sitl
+from companion.tools.fly_mock import COMPANION
 
-import px4_sitl  # noqa: E402
-from fly_mock import COMPANION  # noqa: E402
+REPO = Path(__file__).resolve().parent.parent
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402

@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
+from companion.tools.fly_mock import COMPANION, fly, start_mock_process, stop_process
 
-from fly_mock import COMPANION, fly, start_mock_process, stop_process  # noqa: E402
+REPO = Path(__file__).resolve().parent.parent
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402

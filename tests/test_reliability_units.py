@@ -24,8 +24,10 @@ def _commands(actions):
 
 def _airborne_sim(position=(1.0, 2.0, -4.0)):
     sim = Sim(start=position)
+    sim.ground = 0.0
     st = sim.status
     st.armed, st.main_mode, st.sub_mode, st.mode, st.system_status = True, 3, 0, "POSCTL", 5
+    st.landed_state = 2
     sim.step()
     assert sim.seq.phase == Phase.READY
     return sim

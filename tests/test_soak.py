@@ -12,15 +12,10 @@ link: 2 s here, against scheduling hiccups of the shared machine over ten minute
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
-
-from soak import MASS_DRIFT, RSS_FLAT_MB, TRACKING_SAME, soak  # noqa: E402
-
-from companion.app import LOG_BYTES_PER_STEP  # noqa: E402
+from companion.app import LOG_BYTES_PER_STEP
+from companion.tools.soak import MASS_DRIFT, RSS_FLAT_MB, TRACKING_SAME, soak
 
 
 def test_ten_simulated_minutes_of_missions_in_one_process(tmp_path, companion_toml):

@@ -1,6 +1,6 @@
 """Benchmark of the companion against sitl_mock (the lead folds it into tools/bench.py).
 
-    python tools/bench_companion.py [--repeat 5] [--skip-realtime]
+    python tools/bench_companion.py [--repeat 5] [--skip-realtime]     (or companion-bench-link)
 
 Prints, as the median and the range over ``--repeat`` runs:
 - the end-to-end real-time factor of the paper mission in lockstep (simulated seconds / wall
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fly_mock import fly  # noqa: E402
+from companion.console import Parser, number, run as run_main
+from companion.tools.fly_mock import fly
 
 
 def _children_cpu() -> float:
@@ -60,11 +60,19 @@ def spread(values) -> str:
     return f"{np.median(v):.2f} (range {v.min():.2f}-{v.max():.2f})"
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--repeat", type=int, default=3, help="lockstep runs (default 3)")
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="companion-bench-link", description=__doc__.splitlines()[0])
+    p.add_argument("--repeat", type=number(1, 100, int), default=3, help="lockstep runs (default 3)")
     p.add_argument("--skip-realtime", action="store_true", help="skip the 30 s real-time run")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    return run_main("companion-bench-link", _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
     print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
     runs = [run(["--lockstep"], [], "lockstep") for _ in range(max(1, args.repeat))]
     fig = {k: [r[2][k] for r in runs] for k in runs[0][2]}

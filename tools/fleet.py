@@ -31,14 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from fly_mock import COMPANION, stop_process  # noqa: E402
-from px4_sitl import reserve_instance  # noqa: E402
-
-from companion.flight import Phase  # noqa: E402
-from companion.flightlog import CONTROL_INDEX, read_control  # noqa: E402
+from companion.console import Parser, number, run as run_main
+from companion.flight import Phase
+from companion.flightlog import CONTROL_INDEX, read_control
+from companion.tools.fly_mock import COMPANION, stop_process
+from companion.tools.px4_sitl import reserve_instance
 
 REPO = Path(__file__).resolve().parent.parent
 SPACING_M = 6.0
@@ -150,13 +147,21 @@ def reserve(n: int, first: int = 20):
     return [i for i, _ in taken], [lock for _, lock in taken]
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--vehicles", type=int, default=4)
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="companion-fleet", description=__doc__.splitlines()[0])
+    p.add_argument("--vehicles", type=number(1, 20, int), default=4)
     p.add_argument("--no-solo", action="store_true", help="skip the solo flights (no 1.5x check)")
     p.add_argument("--lockstep", action="store_true", help="lockstep mocks instead of real time")
     p.add_argument("--json", type=Path, default=None)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    return run_main("companion-fleet", _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="fleet_"))
     instances, locks = reserve(args.vehicles)
     try:

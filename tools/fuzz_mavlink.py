@@ -33,12 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from fly_mock import fly  # noqa: E402
-
-from companion import codec  # noqa: E402,F401  (MAVLINK20 and the common dialect)
+from companion import codec  # noqa: F401  (MAVLINK20 and the common dialect first)
+from companion.console import Parser, number, run as run_main
+from companion.tools.fly_mock import fly
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 KINDS = ("random", "truncated", "bad_crc", "wrong_target", "nan_command", "second_sender", "param_set",
@@ -222,13 +219,23 @@ def heartbeat_gaps(log_path: Path) -> tuple[float, int, float]:
     return float(gaps.max()), theirs, (t_last - t_first) if t_first is not None else 0.0
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=int, default=100_000)
-    p.add_argument("--seed", type=int, default=1)
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="companion-fuzz", description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=number(1, 10_000_000, int), default=100_000)
+    p.add_argument("--seed", type=number(0, 2 ** 31 - 1, int), default=1)
     p.add_argument("--mission", default="circle")
-    p.add_argument("--repeat", type=int, default=3, help="missions flown while the frames arrive")
-    args = p.parse_args(argv)
+    p.add_argument("--repeat", type=number(1, 1000, int), default=3, help="missions flown while the frames arrive")
+    return p
+
+
+def main(argv=None) -> int:
+    return run_main("companion-fuzz", _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    from companion.mission import load_mission
+    load_mission(args.mission)
     import tempfile
     work = Path(tempfile.mkdtemp(prefix="fuzz_"))
     flight, fuzzer = fuzzed_flight(args.frames, args.seed, args.mission, args.repeat, work / "logs")

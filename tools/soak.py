@@ -27,15 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from fly_mock import fly  # noqa: E402
-
-from companion.flight import Phase, mission_trajectory  # noqa: E402
-from companion.flightlog import CONTROL_INDEX, read_control  # noqa: E402
-from companion.mission import load_mission  # noqa: E402
-from companion.settings import load_settings  # noqa: E402
+from companion.console import Parser, number, run as run_main
+from companion.flight import Phase, mission_trajectory
+from companion.flightlog import CONTROL_INDEX, read_control
+from companion.mission import load_mission
+from companion.settings import load_settings
+from companion.tools.fly_mock import fly
 
 WINDOW_S = 600.0                 # latency percentiles per 10 simulated minutes
 SEQUENCE_S = 2.5                 # simulated seconds a mission spends streaming, switching, arming, disarming
@@ -97,7 +94,7 @@ class SoakResult:
 
 def missions_for(sim_seconds: float, mission: str) -> int:
     cfg, _ = load_settings()
-    duration = mission_trajectory(load_mission(mission), cfg.flight.land_speed).duration + SEQUENCE_S
+    duration = mission_trajectory(load_mission(mission), cfg.flight).duration + SEQUENCE_S
     return max(2, int(math.ceil(sim_seconds / duration)))
 
 
@@ -165,14 +162,24 @@ def soak(sim_seconds: float, mission: str = "paper_takeoff_hover_land", rate: fl
     return result
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--hours", type=float, default=2.0, help="simulated hours (default 2)")
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="companion-soak", description=__doc__.splitlines()[0])
+    p.add_argument("--hours", type=number(0.01, 100.0), default=2.0, help="simulated hours (default 2)")
     p.add_argument("--mission", default="paper_takeoff_hover_land")
-    p.add_argument("--rate", type=float, default=100.0, help="control rate and lockstep frequency, Hz")
+    p.add_argument("--rate", type=number(10.0, 250.0, float, "Hz"), default=100.0,
+                   help="control rate and lockstep frequency (default 100 Hz)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     p.add_argument("--config", default=None, help="the companion's --config")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    return run_main("companion-soak", _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    load_mission(args.mission)                    # a bad name: one line now, not after the mock started
     print(f"soak: {args.hours:g} simulated hours of {args.mission} at {args.rate:g} Hz, load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
     r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True,
