@@ -218,8 +218,9 @@ def test_mode_change_by_second_client_yields(tmp_path):
     assert not any(m.get_type() == "COMMAND_LONG" and m.command == 176 for m in msgs[first_pos:])
 
 
-def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path):
-    """Random, truncated and corrupted datagrams at the companion's port during the mission."""
+def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path, companion_toml):
+    """Random, truncated and corrupted datagrams at the companion's port during the mission (the paper's
+    gains: RMS_BOUND is theirs on the mock)."""
     rng = np.random.default_rng(5)
     valid = mavutil.mavlink.MAVLink(None, 1, 1).heartbeat_encode(2, 12, 129, 393216, 4, 3).pack(
         mavutil.mavlink.MAVLink(None, 1, 1))
@@ -238,8 +239,8 @@ def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path):
                 data = bytes(bad)
             sock.sendto(data, ("127.0.0.1", ports["onboard"]))
         sock.close()
-    flight = fly("paper_takeoff_hover_land", ["--lockstep"], [], log_dir=tmp_path / "logs",
-                 during=_during_mission(blast))
+    flight = fly("paper_takeoff_hover_land", ["--lockstep"], ["--config", str(companion_toml())],
+                 log_dir=tmp_path / "logs", during=_during_mission(blast))
     assert flight.returncode == 0, flight.stdout + flight.stderr
     assert "Traceback" not in flight.stderr
     flight.load_control(tmp_path / "csv")

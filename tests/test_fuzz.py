@@ -1,6 +1,7 @@
 """Seeded fuzzing during a flight (issue 10): 10^4 random, truncated, CRC-corrupted and well-formed
 but hostile MAVLink 2 frames at the companion's port and at the mock's two ports while the companion
-flies the paper mission in lockstep. The full 10^5 run is ``tools/fuzz_mavlink.py``.
+flies the paper mission in lockstep, with the paper's gains (the mock's nominal bound is theirs). The
+full 10^5 run is ``tools/fuzz_mavlink.py``.
 
 Goals as bounds: no crash and no traceback on either side; the companion's heartbeat never silent
 for more than 1.5 s (1 Hz, with a scheduling margin) and the mock's arriving once per simulated
@@ -20,8 +21,9 @@ FRAMES = 10_000
 SEED = 20260
 
 
-def test_hostile_frames_at_both_ends_during_a_flight(tmp_path):
-    flight, fuzzer = fuzzed_flight(FRAMES, SEED, log_dir=tmp_path / "logs")
+def test_hostile_frames_at_both_ends_during_a_flight(tmp_path, companion_toml):
+    flight, fuzzer = fuzzed_flight(FRAMES, SEED, log_dir=tmp_path / "logs",
+                                   companion_args=("--config", str(companion_toml())))
     assert fuzzer.count == FRAMES
     assert flight.returncode == 0, flight.stdout[-3000:] + flight.stderr
     assert "Traceback" not in flight.stderr and "Traceback" not in flight.mock_output

@@ -191,7 +191,8 @@ def test_second_companion_never_controls_an_occupied_vehicle(tmp_path, companion
             second[name] = (p, *p.communicate(timeout=60))
         proc.send_signal(signal.SIGINT)
 
-    flight = fly(str(mission), ["--lockstep"], [], log_dir=tmp_path / "first", during=intrude)
+    flight = fly(str(mission), ["--lockstep"], ["--config", str(companion_toml())], log_dir=tmp_path / "first",
+                 during=intrude)
     assert flight.returncode == 1 and "landing under control" in flight.stdout, flight.stdout + flight.stderr
     assert "phase: disarmed" in flight.stdout
     flight.load_control(tmp_path / "csv")
@@ -213,7 +214,8 @@ def test_log_directory_not_writable_refuses_with_one_line(tmp_path):
                           cwd=REPO, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
     assert done.returncode == 2
     assert len(done.stderr.strip().splitlines()) == 1, done.stderr
-    assert "flight log" in done.stderr and "refusing to fly without a log" in done.stderr
+    assert "--log-dir" in done.stderr and "cannot write" in done.stderr
+    assert not (blocker.parent / "logs").exists() and done.stdout == ""     # nothing flown, nothing connected
 
 
 def _limited(bytes_: int) -> tuple:
@@ -247,21 +249,29 @@ def test_log_full_in_flight_lands_under_control(tmp_path):
 
 # -- the wall clock set back or forward mid-flight ---------------------------------------------------
 @pytest.fixture(scope="module")
-def nominal_flight(tmp_path_factory):
+def paper_gains(tmp_path_factory):
+    """config/companion.toml with the paper's gains (the mock's nominal 5 cm bound is theirs)."""
+    from companion.tools.fly_mock import companion_config
+    return companion_config(tmp_path_factory.mktemp("cfg") / "companion.toml", flight_gains=False)
+
+
+@pytest.fixture(scope="module")
+def nominal_flight(tmp_path_factory, paper_gains):
     work = tmp_path_factory.mktemp("nominal")
-    flight = fly("circle", ["--lockstep"], [], log_dir=work / "logs")
+    flight = fly("circle", ["--lockstep"], ["--config", str(paper_gains)], log_dir=work / "logs")
     flight.load_control(work / "csv")
     return flight
 
 
 @pytest.mark.parametrize("jump", [3600.0, -3600.0])
-def test_wall_clock_jump_mid_flight_changes_nothing_in_control(tmp_path, nominal_flight, jump):
+def test_wall_clock_jump_mid_flight_changes_nothing_in_control(tmp_path, nominal_flight, paper_gains, jump):
     def jump_at_mission(proc, ports):
         assert _wait_line(proc, r"phase: mission", []), "no mission phase"
         proc.send_signal(signal.SIGUSR1)
 
     program = (sys.executable, str(REPO / "tests" / "wall_clock_jump.py"), str(jump), "--")
-    flight = fly("circle", ["--lockstep"], [], log_dir=tmp_path / "logs", during=jump_at_mission, program=program)
+    flight = fly("circle", ["--lockstep"], ["--config", str(paper_gains)], log_dir=tmp_path / "logs",
+                 during=jump_at_mission, program=program)
     assert flight.returncode == 0, flight.stdout + flight.stderr
     assert "wall clock jumped" in flight.stdout
     c = flight.load_control(tmp_path / "csv")

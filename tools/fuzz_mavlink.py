@@ -17,7 +17,8 @@ GCS ports, from ``phase: streaming`` until the companion exits, in seeded random
 
 Prints what was sent per kind and port, the companion's summary lines of what it dropped and
 ignored, and the goals: no crash and no traceback on either side, heartbeats at 1 Hz both ways,
-the tracking within the nominal bound (5 cm RMS after the climb), every kind counted.
+the tracking within the nominal bound (the same missions flown first without the frames: at most
+1.2 times their worst RMS after the climb, plus 5 mm), every kind counted.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ COMPANION_COUNTS = {"random": "not MAVLink", "truncated": "truncated", "bad_crc"
                     "wrong_target": "addressed to someone else", "nan_command": "command with non-finite parameters",
                     "second_sender": "setpoint from another sender", "param_set": "parameter request",
                     "autopilot_heartbeat": "heartbeat of another autopilot on the system"}
-RMS_BOUND = 0.05
+RMS_BOUND = 0.05                 # the suite's nominal bound with the paper's gains (tests/test_fuzz.py)
+NOMINAL_FACTOR, NOMINAL_SLACK_M = 1.2, 0.005   # the tool: at most this much worse than the same flight unfuzzed
 NAN = math.nan
 
 
@@ -225,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=number(0, 2 ** 31 - 1, int), default=1)
     p.add_argument("--mission", default="circle")
     p.add_argument("--repeat", type=number(1, 1000, int), default=3, help="missions flown while the frames arrive")
+    p.add_argument("--config", default=None, help="the companion's --config")
     return p
 
 
@@ -238,7 +241,10 @@ def _main(argv) -> int:
     load_mission(args.mission)
     import tempfile
     work = Path(tempfile.mkdtemp(prefix="fuzz_"))
-    flight, fuzzer = fuzzed_flight(args.frames, args.seed, args.mission, args.repeat, work / "logs")
+    extra = ("--config", args.config) if args.config else ()
+    nominal = fly(args.mission, ["--lockstep"], ["--repeat", str(args.repeat), *extra], log_dir=work / "nominal")
+    nominal_rms = max(_mission_rms(nominal.load_control(work / "nominal_csv")))
+    flight, fuzzer = fuzzed_flight(args.frames, args.seed, args.mission, args.repeat, work / "logs", extra)
     print(f"companion exit {flight.returncode}, wall {flight.wall_time:.1f} s; frames sent {fuzzer.count}:")
     for name, kinds in fuzzer.sent.items():
         print(f"  to {name:13s} " + ", ".join(f"{k} {n}" for k, n in kinds.items()))
@@ -248,14 +254,15 @@ def _main(argv) -> int:
     dropped = len(re.findall(r"\[sitl_mock\] dropped", flight.mock_output))
     c = flight.load_control(work / "csv")
     rms = max(_mission_rms(c))
+    bound = NOMINAL_FACTOR * nominal_rms + NOMINAL_SLACK_M
     gap, theirs, sim = heartbeat_gaps(flight.log_path)
     missing = [k for k in KINDS if counts.get(COMPANION_COUNTS[k], 0) == 0]
     goals = {"no crash (exit 0, the mock ran to the end)": flight.returncode == 0 and "exit:" in flight.mock_output,
              "no traceback on either side": tracebacks == 0,
              f"the companion's heartbeats at 1 Hz (largest gap {gap:.2f} s)": gap <= 1.5,
              f"the mock's heartbeats at 1 Hz ({theirs} in {sim:.0f} simulated s)": theirs >= sim - 2,
-             f"tracking within {RMS_BOUND * 100:g} cm RMS after the climb (worst mission {rms * 100:.2f} cm)":
-                 rms < RMS_BOUND,
+             f"tracking within the nominal bound (worst mission {rms * 100:.2f} cm RMS after the climb; the same "
+             f"flight without the frames {nominal_rms * 100:.2f} cm, bound {bound * 100:.2f} cm)": rms <= bound,
              "every kind counted in the companion's summary" + (f" (missing: {missing})" if missing else ""):
                  not missing}
     print(f"mock: {dropped} messages its handlers rejected; " + flight.mock_output.strip().splitlines()[-1])
