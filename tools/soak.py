@@ -10,6 +10,17 @@ time), the telemetry-to-setpoint latency percentiles per 10 simulated minutes, t
 Goals (issue 10): RSS flat within 5 MB after the first mission; latency p99 flat within 20 %
 (every 10-minute window within 20 % of their median); the last mission's tracking error within 10 %
 of the first's; no growth of m_hat drift (the last mission's final m_hat within 1 % of the first's).
+
+The mock flies without disturbance by default (``--disturbance``): the paper's disturbance is a
+function of simulated time, so each mission meets it at another phase, and the mission-phase RMS
+then cycles over 8 missions between 1.8 and 7.0 cm (m_hat between 0.984 and 1.014 kg) with no
+trend: first against last would compare two different flights. Without it every mission is the
+same flight, and any change is the companion's.
+
+Found with it: the adaptation runs on while the ground carries the vehicle at the end of the landing
+(the crawl below the estimated ground, until contact is detected), so m_hat falls from 1.00 to about
+0.74 kg there, and the next mission of the same process takes off with it; from the second mission
+on every mission is then the same flight again. The "steady state" lines compare with the second.
 """
 
 from __future__ import annotations
@@ -83,6 +94,11 @@ class SoakResult:
             out["last mission's tracking error within 10 % of the first's"] = (
                 f"{100 * self.rms_m[0]:.2f} cm -> {100 * self.rms_m[-1]:.2f} cm ({100 * change:+.1f} %)",
                 abs(change) <= TRACKING_SAME)
+        if len(self.rms_m) >= 3:
+            change = self.rms_m[-1] / self.rms_m[1] - 1.0
+            out["steady state: the last mission's tracking error within 10 % of the second's"] = (
+                f"{100 * self.rms_m[1]:.2f} cm -> {100 * self.rms_m[-1]:.2f} cm ({100 * change:+.1f} %)",
+                abs(change) <= TRACKING_SAME)
         if len(self.m_hat_kg) >= 2:
             drift = self.m_hat_kg[-1] / self.m_hat_kg[0] - 1.0
             trend = float(np.polyfit(np.arange(len(self.m_hat_kg)), self.m_hat_kg, 1)[0]) * len(self.m_hat_kg)
@@ -99,7 +115,8 @@ def missions_for(sim_seconds: float, mission: str) -> int:
 
 
 def soak(sim_seconds: float, mission: str = "paper_takeoff_hover_land", rate: float = 100.0,
-         log_dir: Path | None = None, mock_args=(), companion_args=(), echo: bool = False) -> SoakResult:
+         log_dir: Path | None = None, mock_args=("--disturbance", "none"), companion_args=(),
+         echo: bool = False) -> SoakResult:
     """Fly ``mission`` repeatedly for about ``sim_seconds`` of simulated time and measure."""
     n = missions_for(sim_seconds, mission)
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="soak_"))
@@ -170,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="control rate and lockstep frequency (default 100 Hz)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     p.add_argument("--config", default=None, help="the companion's --config")
+    p.add_argument("--disturbance", default="none", choices=("none", "paper", "wind", "gusts"),
+                   help="the mock's disturbance (default none: every mission the same flight)")
     return p
 
 
@@ -182,7 +201,7 @@ def _main(argv) -> int:
     load_mission(args.mission)                    # a bad name: one line now, not after the mock started
     print(f"soak: {args.hours:g} simulated hours of {args.mission} at {args.rate:g} Hz, load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
-    r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True,
+    r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True, mock_args=("--disturbance", args.disturbance),
              companion_args=("--config", args.config) if args.config else ())
     if r.returncode != 0:
         print(f"the companion ended with exit {r.returncode}:\n{r.tail}")
@@ -194,6 +213,11 @@ def _main(argv) -> int:
         f"{s / 60:.0f} min: p50 {p50:.3f} ms p99 {p99:.3f} ms" for s, _, p50, p99 in r.latency_windows))
     print(f"RSS at the end of missions 1, 2, last: {r.rss_mb[0]:.1f}, {r.rss_mb[1]:.1f}, {r.rss_mb[-1]:.1f} MB"
           if len(r.rss_mb) >= 2 else "RSS: too few missions")
+    p99 = [w[3] for w in r.latency_windows if w[1] > 1000]
+    if len(p99) >= 2:
+        trend = float(np.polyfit(np.arange(len(p99)), p99, 1)[0]) * len(p99)
+        print(f"latency p99 trend over the run: {trend:+.3f} ms (a growth would show here; the spread is the "
+              f"machine's load, {os.getloadavg()[0]:.1f} now)")
     for goal, (figure, met) in r.goals().items():
         print(f"  {'met' if met else 'MISSED'}: {goal}: {figure}")
     if args.json is not None:
