@@ -243,9 +243,14 @@ def _main(argv) -> int:
     work = Path(tempfile.mkdtemp(prefix="fuzz_"))
     extra = ("--config", args.config) if args.config else ()
     nominal = fly(args.mission, ["--lockstep"], ["--repeat", str(args.repeat), *extra], log_dir=work / "nominal")
+    if nominal.returncode != 0 or nominal.log_path is None:
+        raise RuntimeError(f"the flight without frames failed (exit {nominal.returncode}): "
+                           f"{(nominal.stderr.strip().splitlines() or ['no output'])[-1]}")
     nominal_rms = max(_mission_rms(nominal.load_control(work / "nominal_csv")))
     flight, fuzzer = fuzzed_flight(args.frames, args.seed, args.mission, args.repeat, work / "logs", extra)
     print(f"companion exit {flight.returncode}, wall {flight.wall_time:.1f} s; frames sent {fuzzer.count}:")
+    if flight.log_path is None:
+        raise RuntimeError("the fuzzed flight left no log")
     for name, kinds in fuzzer.sent.items():
         print(f"  to {name:13s} " + ", ".join(f"{k} {n}" for k, n in kinds.items()))
     counts = summary_counts(flight.stdout)
