@@ -77,6 +77,7 @@ class VehicleResult:
     rms_m: float
     mock_line: str
     log: Path | None
+    result: str = ""                   # the companion's result line (why it ended)
 
 
 def _cpu_children() -> float:
@@ -129,10 +130,12 @@ def fly_fleet(vehicles: list[int], instances: list[int], work: Path, lockstep: b
             mission = rows[:, CONTROL_INDEX["phase"]][:, 0] == Phase.MISSION.code
             err = np.linalg.norm(rows[mission][:, CONTROL_INDEX["pos"]] - rows[mission][:, CONTROL_INDEX["pos_d"]], axis=1)
             rms = float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan")
+        (work / f"companion_{k}_{len(vehicles)}.out").write_text(text)
+        ended = re.findall(r"result: (.*)$", text, re.M)
         mock_text = Path(out.name).read_text()
         mock_line = next((line for line in reversed(mock_text.splitlines()) if "exit:" in line), "")
         results.append(VehicleResult(i, int(system.group(1)) if system else None, comp.returncode, rms, mock_line,
-                                     logs[-1] if logs else None))
+                                     logs[-1] if logs else None, ended[-1] if ended else text.strip()[-200:]))
     return results, wall, cpu
 
 
@@ -188,7 +191,7 @@ def _main(argv) -> int:
         ok &= met
         print(f"  vehicle {k}: instance {r.instance}, flew system {r.system} ({'its own' if own else 'NOT its own'}), "
               f"exit {r.returncode}, RMS {100 * r.rms_m:.2f} cm" + (f" = {ratio:.2f}x solo" if k in solo else "")
-              + f"; mock {r.mock_line.split('exit: ')[-1]}")
+              + f"; {r.result}; mock {r.mock_line.split('exit: ')[-1]}")
     if args.json is not None:
         args.json.write_text(json.dumps({"wall_s": wall, "cpu_s": cpu, "solo_rms_m": solo,
                                          "rms_m": [r.rms_m for r in results]}, indent=1))
