@@ -198,10 +198,9 @@ class Companion:
         return code
 
     # -- phases before the loop ---------------------------------------------------------------
-    def _wait_heartbeat(self) -> bool:
-        deadline = time.monotonic() + self.cfg.link.heartbeat_timeout
-        self.say(f"waiting for a PX4 heartbeat on {self.opt.connect} "
-                 f"(timeout {self.cfg.link.heartbeat_timeout:g} s)", log=False)
+    def _listen(self, seconds: float):
+        """Every message received for ``seconds`` [s wall], with our HEARTBEAT going out at 1 Hz meanwhile."""
+        deadline = time.monotonic() + seconds
         next_hb = 0.0
         while time.monotonic() < deadline:
             now = time.monotonic()
@@ -209,20 +208,25 @@ class Companion:
                 self.link.send_heartbeat()
                 next_hb = now + 1.0
             self.link.wait(0.05)
-            for msg in self.link.receive():
-                if is_autopilot_heartbeat(msg):
-                    self.link.latch_peer()
-                    self.status.on_heartbeat(msg, time.monotonic())
-                    self.link.set_target(self.status.system, self.status.component)
-                    if self.opt.sysid is None:
-                        self.link.set_source(self.status.system, self.opt.compid)
-                    kind = "PX4" if self.status.autopilot == mavlink2.MAV_AUTOPILOT_PX4 else \
-                        f"autopilot type {self.status.autopilot} (not PX4)"
-                    self.say(f"phase: connected to system {self.status.system} component "
-                             f"{self.status.component}, {kind}, mode {self.status.mode}, "
-                             f"{'armed' if self.status.armed else 'disarmed'}; we are "
-                             f"{self.link.source[0]}/{self.link.source[1]}")
-                    return True
+            yield from self.link.receive()
+
+    def _wait_heartbeat(self) -> bool:
+        self.say(f"waiting for a PX4 heartbeat on {self.opt.connect} "
+                 f"(timeout {self.cfg.link.heartbeat_timeout:g} s)", log=False)
+        for msg in self._listen(self.cfg.link.heartbeat_timeout):
+            if is_autopilot_heartbeat(msg):
+                self.link.latch_peer()
+                self.status.on_heartbeat(msg, time.monotonic())
+                self.link.set_target(self.status.system, self.status.component)
+                if self.opt.sysid is None:
+                    self.link.set_source(self.status.system, self.opt.compid)
+                kind = "PX4" if self.status.autopilot == mavlink2.MAV_AUTOPILOT_PX4 else \
+                    f"autopilot type {self.status.autopilot} (not PX4)"
+                self.say(f"phase: connected to system {self.status.system} component "
+                         f"{self.status.component}, {kind}, mode {self.status.mode}, "
+                         f"{'armed' if self.status.armed else 'disarmed'}; we are "
+                         f"{self.link.source[0]}/{self.link.source[1]}")
+                return True
         self.say(f"no PX4 heartbeat (component 1) on {self.opt.connect} within "
                  f"{self.cfg.link.heartbeat_timeout:g} s: is the vehicle connected and the address right?",
                  level=logging.ERROR)
@@ -241,16 +245,8 @@ class Companion:
         wait = self.cfg.flight.takeover_wait
         self.say(f"the vehicle is armed in OFFBOARD: watching for {wait:g} s whether another offboard controller "
                  "flies it")
-        deadline = time.monotonic() + wait
-        next_hb = 0.0
-        while time.monotonic() < deadline:
-            now = time.monotonic()
-            if now >= next_hb:
-                self.link.send_heartbeat()
-                next_hb = now + 1.0
-            self.link.wait(0.05)
-            for msg in self.link.receive():
-                self.router.route(msg, time.monotonic())
+        for msg in self._listen(wait):
+            self.router.route(msg, time.monotonic())
             if not (st.armed and st.in_offboard):
                 self.say(f"PX4 fell back to {st.mode}: no other offboard controller")
                 return False

@@ -208,3 +208,43 @@ class LockstepPilot:
 
 def finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
+
+
+def tlog_records(path) -> list:
+    """(unix time [s], sent or logged by us, message) of every record of a companion's .tlog."""
+    mlog = mavutil.mavlink_connection(str(path), dialect="common", robust_parsing=True)
+    out = []
+    while True:
+        m = mlog.recv_msg()
+        if m is None:
+            return out
+        if m.get_type() != "BAD_DATA":
+            out.append((m._timestamp, m.get_srcComponent() != 1, m))
+
+
+def our_texts(records) -> list:
+    """(unix time, text) of the companion's own STATUSTEXT lines in ``tlog_records``."""
+    return [(t, m.text if isinstance(m.text, str) else m.text.decode()) for t, ours, m in records
+            if ours and m.get_type() == "STATUSTEXT"]
+
+
+def wait_line(proc, pattern: str, lines: list):
+    """Read ``proc``'s stdout (kept in ``lines``) until a line matches ``pattern``: the match, or None at EOF."""
+    import re
+    for line in proc.stdout:
+        lines.append(line)
+        found = re.search(pattern, line)
+        if found:
+            return found
+    return None
+
+
+def autopilot_lost_timing(records) -> tuple[float, float]:
+    """From a .tlog of a flight whose autopilot died: (seconds from its last heartbeat to the companion's
+    "no autopilot heartbeat" verdict, how many setpoints were sent after the stale-telemetry verdict)."""
+    last_heartbeat = max(t for t, ours, m in records if not ours and m.get_type() == "HEARTBEAT")
+    texts = our_texts(records)
+    stopped = next(t for t, text in texts if "no fresh telemetry" in text)
+    verdict = next(t for t, text in texts if "no autopilot heartbeat" in text)
+    late = sum(1 for t, ours, m in records if ours and m.get_type() == "SET_ATTITUDE_TARGET" and t > stopped)
+    return verdict - last_heartbeat, late

@@ -17,11 +17,9 @@ sequence and PX4's reactions, not a controller). Without a PX4 build they skip w
 from __future__ import annotations
 
 import os
-import re
 import signal
 import struct
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -31,6 +29,7 @@ import pytest
 
 from companion.tools import px4_sitl
 from companion.tools.fly_mock import COMPANION
+from mavlink_helpers import autopilot_lost_timing, tlog_records, wait_line
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -45,29 +44,11 @@ VERDICT_MARGIN = 3.0
 GPS_GRADE_M = 1.0
 
 
-def _tlog(path) -> list:
-    mlog = mavutil.mavlink_connection(str(path), dialect="common", robust_parsing=True)
-    out = []
-    while True:
-        m = mlog.recv_msg()
-        if m is None:
-            return out
-        if m.get_type() != "BAD_DATA":
-            out.append((m._timestamp, m.get_srcComponent() != 1, m))
-
 
 def _start(args, log_dir: Path):
     return subprocess.Popen([*COMPANION, "--controller", "cascade", "--log-dir", str(log_dir), *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
 
-
-def _wait_line(proc, pattern: str, lines: list):
-    for line in proc.stdout:
-        lines.append(line)
-        found = re.search(pattern, line)
-        if found:
-            return found
-    return None
 
 
 def _set_param_int(px4, name: str, value: int, timeout: float = 10.0) -> None:
@@ -95,7 +76,7 @@ def _px4_killed(work: Path) -> dict:
     try:
         comp = _start(["--connect", f"udpout:127.0.0.1:{px4.ports['onboard_local']}", "--yes"], work / "logs")
         lines: list = []
-        if _wait_line(comp, r"phase: mission", lines) is None:
+        if wait_line(comp, r"phase: mission", lines) is None:
             comp.kill()
             out["error"] = "".join(lines) + comp.stderr.read()
             return out
@@ -123,12 +104,12 @@ def _restart_in_the_air(work: Path) -> dict:
         with px4_sitl.TruthRecorder(px4) as truth:
             first = _start(["--connect", f"udpout:127.0.0.1:{px4.ports['onboard_local']}", "--yes"], work / "first")
             lines: list = []
-            found = _wait_line(first, r"local UDP port (\d+)", lines)
+            found = wait_line(first, r"local UDP port (\d+)", lines)
             if found is None:
                 out["error"] = "".join(lines) + first.stderr.read()
                 return out
             port = int(found.group(1))
-            if _wait_line(first, r"phase: mission", lines) is None:
+            if wait_line(first, r"phase: mission", lines) is None:
                 first.kill()
                 out["error"] = "".join(lines) + first.stderr.read()
                 return out
@@ -178,14 +159,9 @@ def test_px4_killed_mid_flight_companion_stops_and_exits(flights):
     assert not r.get("hung") and r["returncode"] == 1, r["stdout"][-3000:] + r["stderr"]
     assert "no fresh telemetry" in r["stdout"] and "no autopilot heartbeat" in r["stdout"], r["stdout"][-3000:]
     assert "summary:" in r["stdout"] and "Traceback" not in r["stderr"]
-    records = _tlog(r["log"])
-    last_heartbeat = max(t for t, ours, m in records if not ours and m.get_type() == "HEARTBEAT")
-    texts = [(t, m.text if isinstance(m.text, str) else m.text.decode()) for t, ours, m in records
-             if ours and m.get_type() == "STATUSTEXT"]
-    stopped = next(t for t, text in texts if "no fresh telemetry" in text)
-    verdict = next(t for t, text in texts if "no autopilot heartbeat" in text)
-    assert HEARTBEAT_LOST <= verdict - last_heartbeat <= HEARTBEAT_LOST + VERDICT_MARGIN, verdict - last_heartbeat
-    assert not [t for t, ours, m in records if ours and m.get_type() == "SET_ATTITUDE_TARGET" and t > stopped]
+    delay, late_setpoints = autopilot_lost_timing(tlog_records(r["log"]))
+    assert HEARTBEAT_LOST <= delay <= HEARTBEAT_LOST + VERDICT_MARGIN, delay
+    assert late_setpoints == 0
 
 
 def test_restart_against_px4_in_the_air_refuses_without_yes(flights):
@@ -193,7 +169,7 @@ def test_restart_against_px4_in_the_air_refuses_without_yes(flights):
     assert "error" not in r, r.get("error")
     code, out, err = r["refused"]
     assert code == 1 and "not taking it over without --yes" in out, out + err
-    sent = {m.get_type() for _, ours, m in _tlog(r["logs"]["refused"]) if ours}
+    sent = {m.get_type() for _, ours, m in tlog_records(r["logs"]["refused"]) if ours}
     assert sent <= {"HEARTBEAT", "STATUSTEXT"}, sent
 
 
@@ -203,7 +179,7 @@ def test_restart_against_px4_in_the_air_takes_over_and_lands_with_yes(flights):
     code, out, err = r["took"]
     assert code == 0, out[-4000:] + err + r["px4_log"][-2000:]
     assert "phase: streaming (taking over" in out and "phase: disarmed" in out
-    records = _tlog(r["logs"]["took"])
+    records = tlog_records(r["logs"]["took"])
     setpoints = [(t, m) for t, ours, m in records if ours and m.get_type() == "SET_ATTITUDE_TARGET"]
     assert setpoints[0][1].thrust > 0.3, "the first setpoint to a flying vehicle must carry it"
     heartbeats = [m for _, ours, m in records if not ours and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]

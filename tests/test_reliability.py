@@ -10,7 +10,6 @@ early) and from above by heartbeat_lost plus a margin of three of its 1 Hz ticks
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
@@ -22,45 +21,21 @@ import numpy as np
 import pytest
 
 from companion.tools.fly_mock import COMPANION, fly, start_mock_process, stop_process
+from mavlink_helpers import autopilot_lost_timing, tlog_records, wait_line
 
 REPO = Path(__file__).resolve().parent.parent
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
 
 RMS_BOUND = 0.05
 HEARTBEAT_LOST = 1.0
 VERDICT_MARGIN = 3.0          # s: the loop's 1 Hz duties, three times over, on a busy machine
 
 
-def _wait_line(proc, pattern: str, lines: list) -> re.Match | None:
-    for line in proc.stdout:
-        lines.append(line)
-        found = re.search(pattern, line)
-        if found:
-            return found
-    return None
-
-
-def _tlog(path) -> list:
-    """(unix time [s], sent by us, message) of every record of a .tlog."""
-    mlog = mavutil.mavlink_connection(str(path), dialect="common", robust_parsing=True)
-    out = []
-    while True:
-        m = mlog.recv_msg()
-        if m is None:
-            return out
-        if m.get_type() != "BAD_DATA":
-            out.append((m._timestamp, m.get_srcComponent() != 1, m))
 
 
 def _sent(records, kind: str) -> list:
     return [m for _, ours, m in records if ours and m.get_type() == kind]
 
-
-def _texts(records) -> list:
-    return [(t, m.text if isinstance(m.text, str) else m.text.decode()) for t, ours, m in records
-            if ours and m.get_type() == "STATUSTEXT"]
 
 
 def _config(companion_toml, **flight) -> Path:
@@ -75,7 +50,7 @@ def test_mock_killed_mid_flight_companion_detects_it_stops_and_exits(tmp_path, c
     killed = {}
 
     def kill_mock(proc, ports):
-        assert _wait_line(proc, r"phase: mission", []), "no mission phase"
+        assert wait_line(proc, r"phase: mission", []), "no mission phase"
         ports["mock"].kill()
         killed["at"] = time.time()
 
@@ -84,14 +59,9 @@ def test_mock_killed_mid_flight_companion_detects_it_stops_and_exits(tmp_path, c
     assert flight.returncode == 1, flight.stdout + flight.stderr
     assert "no fresh telemetry" in flight.stdout and "no autopilot heartbeat" in flight.stdout, flight.stdout
     assert "summary:" in flight.stdout and "Traceback" not in flight.stderr
-    records = _tlog(flight.log_path)
-    last_heartbeat = max(t for t, ours, m in records if not ours and m.get_type() == "HEARTBEAT")
-    texts = _texts(records)
-    stopped = next(t for t, text in texts if "no fresh telemetry" in text)
-    verdict = next(t for t, text in texts if "no autopilot heartbeat" in text)
-    assert HEARTBEAT_LOST <= verdict - last_heartbeat <= HEARTBEAT_LOST + VERDICT_MARGIN, verdict - last_heartbeat
-    # Setpoints stop at the stale-telemetry verdict; only mode commands after it (Hold, never answered).
-    assert not [t for t, ours, m in records if ours and m.get_type() == "SET_ATTITUDE_TARGET" and t > stopped]
+    delay, late_setpoints = autopilot_lost_timing(tlog_records(flight.log_path))
+    assert HEARTBEAT_LOST <= delay <= HEARTBEAT_LOST + VERDICT_MARGIN, delay
+    assert late_setpoints == 0     # they stop at the stale-telemetry verdict; after it only Hold, never answered
 
 
 # -- the companion killed mid-flight, and the next companion against the vehicle still in the air --
@@ -108,10 +78,10 @@ def test_companion_killed_log_reads_then_restart_refuses_without_yes_and_takes_o
     mock = None
     try:
         lines: list = []
-        port = int(_wait_line(first, r"local UDP port (\d+)", lines).group(1))
+        port = int(wait_line(first, r"local UDP port (\d+)", lines).group(1))
         # The mock runs on by itself after the kill (lockstep grace), as PX4 does in real time.
         mock, _ = start_mock_process(["--lockstep", "--lockstep-grace", "0.01"], mock_out, onboard_remote=port)
-        assert _wait_line(first, r"phase: mission", lines), "".join(lines)
+        assert wait_line(first, r"phase: mission", lines), "".join(lines)
         first.kill()
         first.wait()
         mock_log = tmp_path / "mock.log"
@@ -137,7 +107,7 @@ def test_companion_killed_log_reads_then_restart_refuses_without_yes_and_takes_o
         out, err = refused.communicate(timeout=60)
         assert refused.returncode == 1, out + err
         assert "not taking it over without --yes" in out, out
-        sent = {m.get_type() for _, ours, m in _tlog(next((tmp_path / "refused").glob("*.tlog"))) if ours}
+        sent = {m.get_type() for _, ours, m in tlog_records(next((tmp_path / "refused").glob("*.tlog"))) if ours}
         assert sent <= {"HEARTBEAT", "STATUSTEXT"}, sent
 
         # With --yes: taken over, held, landed where it was, disarmed.
@@ -145,7 +115,7 @@ def test_companion_killed_log_reads_then_restart_refuses_without_yes_and_takes_o
         out, err = took.communicate(timeout=120)
         assert took.returncode == 0, out + err
         assert "phase: streaming (taking over" in out and "phase: disarmed" in out, out
-        records = _tlog(next((tmp_path / "took").glob("*.tlog")))
+        records = tlog_records(next((tmp_path / "took").glob("*.tlog")))
         setpoints = _sent(records, "SET_ATTITUDE_TARGET")
         assert setpoints[0].thrust > 0.3, "the first setpoint to a flying vehicle must carry it"
         tail = mock_log.read_text().split("Failsafe activated")[1]
@@ -184,7 +154,7 @@ def test_second_companion_never_controls_an_occupied_vehicle(tmp_path, companion
     second = {}
 
     def intrude(proc, ports):
-        assert _wait_line(proc, r"phase: mission", []), "no mission phase"
+        assert wait_line(proc, r"phase: mission", []), "no mission phase"
         for name, link in (("gcs", ports["mock_gcs"]), ("onboard", ports["mock_onboard"])):
             p = _start_companion(["--connect", f"udpout:127.0.0.1:{link}", "--yes", "--config", config],
                                  tmp_path / name)
@@ -202,7 +172,7 @@ def test_second_companion_never_controls_an_occupied_vehicle(tmp_path, companion
     p, out, err = second["onboard"]
     assert p.returncode == 1 and "no PX4 heartbeat" in out, out + err
     for name in second:
-        sent = {m.get_type() for _, ours, m in _tlog(next((tmp_path / name).glob("*.tlog"))) if ours}
+        sent = {m.get_type() for _, ours, m in tlog_records(next((tmp_path / name).glob("*.tlog"))) if ours}
         assert sent <= {"HEARTBEAT", "STATUSTEXT"}, (name, sent)
 
 
@@ -244,7 +214,7 @@ def test_log_full_in_flight_lands_under_control(tmp_path):
     assert "phase: disarmed" in flight.stdout, flight.stdout
     assert flight.mock_output.index("] ARMED") < flight.mock_output.rindex("] DISARMED")
     # What was written before the failure still reads.
-    assert any(m.get_type() == "DEBUG_FLOAT_ARRAY" for _, _, m in _tlog(flight.log_path))
+    assert any(m.get_type() == "DEBUG_FLOAT_ARRAY" for _, _, m in tlog_records(flight.log_path))
 
 
 # -- the wall clock set back or forward mid-flight ---------------------------------------------------
@@ -266,7 +236,7 @@ def nominal_flight(tmp_path_factory, paper_gains):
 @pytest.mark.parametrize("jump", [3600.0, -3600.0])
 def test_wall_clock_jump_mid_flight_changes_nothing_in_control(tmp_path, nominal_flight, paper_gains, jump):
     def jump_at_mission(proc, ports):
-        assert _wait_line(proc, r"phase: mission", []), "no mission phase"
+        assert wait_line(proc, r"phase: mission", []), "no mission phase"
         proc.send_signal(signal.SIGUSR1)
 
     program = (sys.executable, str(REPO / "tests" / "wall_clock_jump.py"), str(jump), "--")
@@ -276,7 +246,7 @@ def test_wall_clock_jump_mid_flight_changes_nothing_in_control(tmp_path, nominal
     assert "wall clock jumped" in flight.stdout
     c = flight.load_control(tmp_path / "csv")
     # The log's record stamps are wall time (the tlog format) and did jump: the injection worked.
-    stamps = np.array([t for t, _, _ in _tlog(flight.log_path)])
+    stamps = np.array([t for t, _, _ in tlog_records(flight.log_path)])
     assert np.any(np.abs(np.diff(stamps) - jump) < 60.0)
     # Control did not notice: the same tracking as the flight without a jump, and no abort.
     rms, _ = flight.error_after(5.0)
