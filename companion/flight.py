@@ -600,7 +600,9 @@ class FlightSequence:
             if hb_age > self.cfg.link.heartbeat_lost:
                 actions.append(Action(ActionKind.WARN, f"no autopilot heartbeat for {hb_age:.1f} s: the autopilot "
                                                       "is gone, exiting"))
-                return self._finish(1, f"{self.reason}; then no autopilot heartbeat", actions)
+                lost = "no autopilot heartbeat"
+                return self._finish(1, self.reason if self.reason.startswith(lost) else f"{self.reason}; then {lost}",
+                                    actions)
         if self.phase in STREAMING_PHASES:
             age = now - self.last_state_wall if self.last_state_wall is not None else math.inf
             hb_age = now - st.last_heartbeat if st.last_heartbeat is not None else math.inf

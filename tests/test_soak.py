@@ -8,14 +8,12 @@ tracking error within 10 % of the first's, m_hat's drift not growing (the last m
 m_hat within 1 % of the first's), and a log no bigger per control step than the companion's own
 estimate when it checks the free space before arming. The first mission is not yet the same flight
 as the others (the strict xfail below says why, and turns red once that is fixed); from the
-second on, the tracking and m_hat bounds hold against the second mission. The latency's flatness is a wall-clock figure
-and stays in the tool. In lockstep a wall-clock stale-telemetry limit measures the machine, not the
-link: 2 s here, against scheduling hiccups of the shared machine over ten minutes.
+second on, the tracking and m_hat bounds hold against the second mission. The latency's flatness
+is a wall-clock figure and stays in the tool. In lockstep the wall-clock link limits measure the
+machine, not the link: the soak raises them (tools/soak.py, lockstep_config).
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import pytest
 
@@ -28,8 +26,7 @@ def ten_minutes(tmp_path_factory):
     from companion.tools.fly_mock import companion_config
     work = tmp_path_factory.mktemp("soak")
     config = companion_config(work / "companion.toml", flight_gains=False)
-    config.write_text(config.read_text().replace("stale_timeout = 0.3", "stale_timeout = 2.0", 1))
-    return soak(600.0, rate=50.0, log_dir=work / "logs", companion_args=("--config", str(config)))
+    return soak(600.0, rate=50.0, log_dir=work / "logs", config=config)
 
 
 def test_ten_simulated_minutes_of_missions_in_one_process(ten_minutes):

@@ -114,12 +114,30 @@ def missions_for(sim_seconds: float, mission: str) -> int:
     return max(2, int(math.ceil(sim_seconds / duration)))
 
 
+def lockstep_config(base: Path | None, out: Path) -> Path:
+    """``base`` (default config/companion.toml) with the wall-clock link limits of a lockstep soak:
+    telemetry stale after 2 s, heartbeat lost after 10 s. In lockstep the simulation waits for the
+    companion, so these limits measure the machine's scheduling, not the link: on the loaded shared
+    machine a starved process let the mock's grace advance the clock at 0.2x real time, its 1 Hz
+    (simulated) heartbeat then came every 5 s of wall time, and the default 3 s ended a soak."""
+    import re
+    from companion.settings import DEFAULT_PATH
+    text = Path(base or DEFAULT_PATH).read_text()
+    text = re.sub(r"^stale_timeout = [0-9.]+", "stale_timeout = 2.0", text, count=1, flags=re.M)
+    text = re.sub(r"^heartbeat_lost = [0-9.]+", "heartbeat_lost = 10.0", text, count=1, flags=re.M)
+    out.write_text(text)
+    return out
+
+
 def soak(sim_seconds: float, mission: str = "paper_takeoff_hover_land", rate: float = 100.0,
-         log_dir: Path | None = None, mock_args=("--disturbance", "none"), companion_args=(),
+         log_dir: Path | None = None, mock_args=("--disturbance", "none"), config: Path | None = None,
          echo: bool = False) -> SoakResult:
-    """Fly ``mission`` repeatedly for about ``sim_seconds`` of simulated time and measure."""
+    """Fly ``mission`` repeatedly for about ``sim_seconds`` of simulated time and measure (``config``:
+    the companion's, with ``lockstep_config``'s limits)."""
     n = missions_for(sim_seconds, mission)
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="soak_"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    companion_args = ("--config", str(lockstep_config(config, log_dir / "soak_companion.toml")))
     rss_at_end: list[float] = []
     trace: list[tuple[float, float]] = []
     lines: list[str] = []
@@ -147,7 +165,8 @@ def soak(sim_seconds: float, mission: str = "paper_takeoff_hover_land", rate: fl
         done.set()
 
     period = 1.0 / rate
-    flight = fly(mission, ["--lockstep", "--lockstep-period", f"{period:g}", "--quiet", *mock_args],
+    flight = fly(mission, ["--lockstep", "--lockstep-period", f"{period:g}", "--lockstep-grace", "0.2", "--quiet",
+                           *mock_args],
                  ["--repeat", str(n), "--rate", f"{rate:g}", *companion_args], log_dir=log_dir, during=watch,
                  timeout=max(600.0, sim_seconds))
     done.set()
@@ -186,7 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=number(10.0, 250.0, float, "Hz"), default=100.0,
                    help="control rate and lockstep frequency (default 100 Hz)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
-    p.add_argument("--config", default=None, help="the companion's --config")
+    p.add_argument("--config", default=None,
+                   help="the companion's --config (its stale and heartbeat limits raised for lockstep, see "
+                        "lockstep_config)")
     p.add_argument("--disturbance", default="none", choices=("none", "paper", "wind", "gusts"),
                    help="the mock's disturbance (default none: every mission the same flight)")
     return p
@@ -202,7 +223,7 @@ def _main(argv) -> int:
     print(f"soak: {args.hours:g} simulated hours of {args.mission} at {args.rate:g} Hz, load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
     r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True, mock_args=("--disturbance", args.disturbance),
-             companion_args=("--config", args.config) if args.config else ())
+             config=Path(args.config) if args.config else None)
     if r.returncode != 0:
         print(f"the companion ended with exit {r.returncode}:\n{r.tail}")
     print(f"exit {r.returncode}: {len(r.rms_m)} missions, {r.simulated_s / 3600:.2f} simulated hours in "
