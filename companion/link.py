@@ -10,7 +10,7 @@ go through ``companion.codec``, the rest through pymavlink.
 
 Received bytes are framed by ``codec.Parser`` (per datagram on UDP, so a cut-off frame
 never damages the next datagram). On UDP the link answers one peer: the address given
-(udpout), or the address the autopilot's heartbeat came from (udpin, ``latch_peer``).
+(udpout), or the address the autopilot's heartbeat came from (udpin, udpbcast: ``latch_peer``).
 Frames from any other address are counted and handed to ``on_foreign``, never routed,
 and nothing is sent back to them (pymavlink's udpin would send to every address it
 ever heard from).
@@ -95,6 +95,7 @@ class MavLink:
         self.mav.set_send_callback(self._on_send)
         self._udp = isinstance(self.conn, mavutil.mavudp)
         self._udp_server = self._udp and self.conn.udp_server
+        self._broadcast = self._udp and not self._udp_server and self.conn.broadcast
         self.parser = codec.Parser(stream=not self._udp)
         self.decoder = codec.Decoder()
         self.undecodable = 0
@@ -105,7 +106,8 @@ class MavLink:
         if self._udp and not self._udp_server:
             host, port = self.conn.destination_addr
             try:
-                self.peer = (socket.gethostbyname(host), int(port))
+                if not self._broadcast:               # udpbcast: the peer is whoever answers (latch_peer)
+                    self.peer = (socket.gethostbyname(host), int(port))
                 self.conn.port.bind(("0.0.0.0", 0))     # the port the first send would pick, known now
             except OSError as exc:
                 self.conn.close()
@@ -126,9 +128,12 @@ class MavLink:
         self.target_component = component
 
     def latch_peer(self) -> None:
-        """Answer only the address the message just received came from (the autopilot's), on a UDP server."""
-        if self._udp_server and self._last_address is not None:
+        """Answer only the address the message just received came from (the autopilot's), on a UDP server
+        or a broadcast link (which then sends to it alone, as pymavlink does once it has heard a reply)."""
+        if (self._udp_server or self._broadcast) and self._last_address is not None:
             self.peer = self._last_address
+            if self._broadcast:
+                self.conn.last_address = self.peer
 
     @property
     def bad_packets(self) -> int:

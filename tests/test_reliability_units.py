@@ -190,3 +190,24 @@ def test_udpin_link_answers_only_the_autopilot_it_latched_onto():
         link.close()
         autopilot.close()
         intruder.close()
+
+
+def test_udpout_link_takes_frames_only_from_the_address_it_sends_to():
+    autopilot, intruder = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    for s in (autopilot, intruder):
+        s.bind(("127.0.0.1", 0))
+        s.settimeout(0.5)
+    link = MavLink(f"udpout:127.0.0.1:{autopilot.getsockname()[1]}", 1, 191)
+    px4 = mavlink.MAVLink(None, 1, 1)
+    try:
+        link.send_heartbeat()
+        _, ours = autopilot.recvfrom(300)
+        frame = px4.heartbeat_encode(2, 12, 29, 50593792, 3, 3).pack(px4)
+        intruder.sendto(frame, ours)
+        autopilot.sendto(frame, ours)
+        time.sleep(0.05)
+        assert [m.get_srcSystem() for m in link.receive()] == [1] and link.foreign == 1
+    finally:
+        link.close()
+        autopilot.close()
+        intruder.close()
