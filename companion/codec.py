@@ -9,7 +9,8 @@ pymavlink uses too): about 2 us each. pymavlink remains the reference: the tests
 every frame packed here with pymavlink's bytes and every message parsed here with
 pymavlink's decode, field by field.
 
-``Parser`` splits bytes into frames (MAVLink 2 and 1) and counts what it drops by kind; a
+``packer(name)`` builds the same for any other message on first use (the mock's streams), and
+``frame`` frames a payload pymavlink cannot encode. ``Parser`` splits bytes into frames (MAVLink 2 and 1) and counts what it drops by kind; a
 datagram parser starts afresh for every datagram (a truncated frame never swallows the
 next datagram), a stream parser (serial, TCP) keeps a partial frame for the next chunk.
 ``decode`` gives hot messages as ``Decoded`` objects (pymavlink's field names and
@@ -95,21 +96,45 @@ def _layout(cls) -> list[tuple[str, int, bool, int]]:
     return out
 
 
+def frame(seq: int, sysid: int, compid: int, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
+    """One MAVLink 2 frame of ``payload`` (trailing zero bytes dropped, as MAVLink 2 and pymavlink do)."""
+    payload = payload.rstrip(b"\x00") or b"\x00"
+    body = _HEADER.pack(MAGIC_V2, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16) + payload
+    return body + _CRC.pack(_crc16(body[1:] + bytes((crc_extra,)), 0xFFFF))
+
+
 def _make_packer(cls):
-    """``pack(seq, sysid, compid, *fields in pymavlink's *_encode order) -> bytes`` of one MAVLink 2 frame."""
+    """``pack(seq, sysid, compid, *fields in pymavlink's *_encode order) -> bytes`` of one MAVLink 2 frame;
+    trailing extension fields may be left out (their defaults are pymavlink's)."""
+    import inspect
     layout = _layout(cls)
     wire = ", ".join(f"*{n}" if length and not is_char else n for n, length, is_char, _ in layout)
-    args = ", ".join(cls.fieldnames)
+    encode = inspect.signature(getattr(mavlink2.MAVLink, f"{cls.msgname.lower()}_encode"))
+    defaults = {p.name: p.default for p in encode.parameters.values() if p.default is not inspect.Parameter.empty}
+    args = ", ".join(f"{n}=_default_{n}" if n in defaults else n for n in cls.fieldnames)
+    crc_extra = bytes((cls.crc_extra,))
     source = (f"def pack(seq, sysid, compid, {args}):\n"
               f"    payload = _pack({wire}).rstrip(b'\\x00') or b'\\x00'\n"
-              f"    frame = _header(0xFD, len(payload), 0, 0, seq, sysid, compid, {cls.id & 0xFFFF}, {cls.id >> 16})"
+              f"    body = _header(0xFD, len(payload), 0, 0, seq, sysid, compid, {cls.id & 0xFFFF}, {cls.id >> 16})"
               f" + payload\n"
-              f"    return frame + _crc_pack(_crc16(frame[1:] + {bytes((cls.crc_extra,))!r}, 0xFFFF))\n")
-    scope = {"_pack": cls.unpacker.pack, "_header": _HEADER.pack, "_crc_pack": _CRC.pack, "_crc16": _crc16}
+              f"    return body + _crc_pack(_crc16(body[1:] + {crc_extra!r}, 0xFFFF))\n")
+    scope = {"_pack": cls.unpacker.pack, "_header": _HEADER.pack, "_crc_pack": _CRC.pack, "_crc16": _crc16,
+             **{f"_default_{n}": v for n, v in defaults.items()}}
     exec(compile(source, f"<codec pack {cls.msgname}>", "exec"), scope)  # noqa: S102 (generated from pymavlink's tables)
     pack = scope["pack"]
     pack.msg_id = cls.id
     pack.__doc__ = f"{cls.msgname} as one MAVLink 2 frame (fields as pymavlink's {cls.msgname.lower()}_encode)."
+    return pack
+
+
+_PACKERS: dict[str, object] = {}
+
+
+def packer(name: str):
+    """The generated packer of common-dialect message ``name`` (e.g. "ATTITUDE"), built on first use."""
+    pack = _PACKERS.get(name)
+    if pack is None:
+        pack = _PACKERS[name] = _make_packer(getattr(mavlink2, f"MAVLink_{name.lower()}_message"))
     return pack
 
 
@@ -144,7 +169,7 @@ PACKED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_targe
           mavlink2.MAVLink_debug_float_array_message)
 PARSED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_target_message,
           mavlink2.MAVLink_debug_float_array_message)
-PACK = {cls.id: _make_packer(cls) for cls in PACKED}
+PACK = {cls.id: packer(cls.msgname) for cls in PACKED}
 _PARSE = {cls.id: _make_decoder(cls)[1] for cls in PARSED}
 pack_odometry = PACK[mavlink2.MAVLINK_MSG_ID_ODOMETRY]
 pack_set_attitude_target = PACK[mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET]

@@ -147,6 +147,25 @@ def from_table(cls: type, table: dict, where: str):
     return obj
 
 
+def load_overlaid(cls: type, base_path: str | Path, overlay_path: str | Path | None, section: str):
+    """``cls`` from table ``section`` of ``base_path``, with the same table of ``overlay_path`` (if any) on top.
+
+    An overlay file without that table changes nothing; errors about its keys name it.
+    """
+    base = load(cls, base_path, section)
+    if overlay_path is None or Path(overlay_path).resolve() == Path(base_path).resolve():
+        return base
+    overlay = read_toml(overlay_path).get(section, {})
+    where = f"{overlay_path}: {section}"
+    if not isinstance(overlay, dict):
+        raise ConfigError(f"{where}: expected a table, got {overlay!r}")
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overlay) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(sorted(known))})")
+    return replace(base, where, **overlay)
+
+
 def replace(obj, where: str, **changes):
     """``dataclasses.replace`` that checks each changed value against its field's range (and ``validate``)."""
     if not changes:

@@ -23,6 +23,20 @@ def _floats(text: str, count: int) -> tuple[float, ...]:
     return values
 
 
+def wind_force(text: str) -> tuple[float, float, float]:
+    """FX,FY,FZ [N, NED] of --wind (also tools/simulate.py's)."""
+    try:
+        values = _floats(text, 3)
+        if max(map(abs, values)) > 1000.0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FX,FY,FZ in N (NED, each within +-1000), got {text!r}") from None
+    return values
+
+
+turbulence_intensity = number(0.0, 100.0)   # SIGMA [N] of --turbulence
+
+
 def _blackout(text: str) -> tuple[float, float]:
     try:
         start, duration = _floats(text.replace(":", ","), 2)
@@ -95,10 +109,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local UDP port of the onboard link (default 14580+N; 0 = any free)")
     p.add_argument("--onboard-remote-port", type=local_port,
                    help="onboard link sends to this port (default 14540+N; 0 = nowhere until a client speaks)")
-    p.add_argument("--remote-host", type=_host, default="127.0.0.1", help="host both links send to until latched")
+    p.add_argument("--display-port", type=local_port,
+                   help="local UDP port of SIH's display link (default 19450+N; 0 = any free)")
+    p.add_argument("--display-remote-port", type=local_port,
+                   help="the display link sends SIH's truth (HIL_STATE_QUATERNION) to this port (default 19410+N; "
+                        "0 = nowhere)")
+    p.add_argument("--remote-host", type=_host, default="127.0.0.1", help="host the links send to until latched")
     p.add_argument("--bind", type=_host, default="0.0.0.0", help="address the links bind to")
-    p.add_argument("--vehicle", default="default", help="vehicle file or preset name (default, sih)")
+    p.add_argument("--vehicle", default="default",
+                   help="vehicle file or preset: default (PX4's SIH quad as measured) or paper (the paper's ideal)")
     p.add_argument("--disturbance", choices=MODELS, default="paper", help="disturbance model (default paper)")
+    p.add_argument("--wind", type=wind_force, default=(0.0, 0.0, 0.0), metavar="FX,FY,FZ",
+                   help="constant wind force in N (NED) on top of --disturbance (k_v v_wind for SIH's drag k_v)")
+    p.add_argument("--turbulence", type=turbulence_intensity, default=0.0, metavar="SIGMA",
+                   help="Dryden turbulence of force intensity SIGMA in N (seeded with --seed)")
     p.add_argument("--speed", type=number(0.01, 1000.0), default=1.0, help="simulation clock / wall clock")
     p.add_argument("--lockstep", action="store_true", help="advance one period per received setpoint")
     p.add_argument("--lockstep-period", type=number(0.002, 1.0), default=0.01,
@@ -153,7 +177,9 @@ def _main(argv: list[str] | None) -> int:
 
     opt = Options(instance=args.instance, gcs_port=args.gcs_port, gcs_remote_port=args.gcs_remote_port,
                   onboard_port=args.onboard_port, onboard_remote_port=args.onboard_remote_port,
+                  display_port=args.display_port, display_remote_port=args.display_remote_port,
                   remote_host=args.remote_host, bind_host=args.bind, vehicle=vehicle, disturbance=args.disturbance,
+                  wind=args.wind, turbulence=args.turbulence,
                   speed=args.speed, lockstep=args.lockstep, lockstep_period=args.lockstep_period,
                   lockstep_grace=args.lockstep_grace, lockstep_spin=args.lockstep_spin, seed=args.seed, quiet=args.quiet,
                   loss_in=args.loss if args.loss_in is None else args.loss_in,
@@ -179,13 +205,14 @@ def _main(argv: list[str] | None) -> int:
             print(f"sitl-mock: error: --port-file {args.port_file}: {exc.strerror or exc}", file=sys.stderr)
             return 2
     if not args.quiet:
-        g, o = server.links
+        g, o, d = server.links
         mode = "lockstep" if args.lockstep else f"speed {args.speed:g}"
         def remote(link):
             return f"{link.remote[0]}:{link.remote[1]}" if link.remote else "its first client"
         print(f"[sitl_mock] PX4 SITL stand-in: system {server.sysid}, vehicle {vehicle.name}, disturbance "
               f"{args.disturbance}, {mode}; GCS link udp {g.local_port} -> {remote(g)}, "
-              f"onboard link udp {o.local_port} -> {remote(o)}", flush=True)
+              f"onboard link udp {o.local_port} -> {remote(o)}, SIH display (truth) udp {d.local_port} -> "
+              f"{remote(d) if d.remote else 'nowhere'}", flush=True)
     try:
         server.run()
     except KeyboardInterrupt:

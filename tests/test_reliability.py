@@ -26,7 +26,8 @@ from mavlink_helpers import autopilot_lost_timing, tlog_records, wait_line
 REPO = Path(__file__).resolve().parent.parent
 
 
-RMS_BOUND = 0.05
+RMS_BOUND = 0.05              # the paper's gains on the paper's ideal vehicle (PAPER), as tests/test_companion_e2e.py
+PAPER = ["--vehicle", "paper"]
 HEARTBEAT_LOST = 1.0
 VERDICT_MARGIN = 3.0          # s: the loop's 1 Hz duties, three times over, on a busy machine
 
@@ -161,7 +162,7 @@ def test_second_companion_never_controls_an_occupied_vehicle(tmp_path, companion
             second[name] = (p, *p.communicate(timeout=60))
         proc.send_signal(signal.SIGINT)
 
-    flight = fly(str(mission), ["--lockstep"], ["--config", str(companion_toml())], log_dir=tmp_path / "first",
+    flight = fly(str(mission), ["--lockstep", *PAPER], ["--config", str(companion_toml())], log_dir=tmp_path / "first",
                  during=intrude)
     assert flight.returncode == 1 and "landing under control" in flight.stdout, flight.stdout + flight.stderr
     assert "phase: disarmed" in flight.stdout
@@ -228,7 +229,7 @@ def paper_gains(tmp_path_factory):
 @pytest.fixture(scope="module")
 def nominal_flight(tmp_path_factory, paper_gains):
     work = tmp_path_factory.mktemp("nominal")
-    flight = fly("circle", ["--lockstep"], ["--config", str(paper_gains)], log_dir=work / "logs")
+    flight = fly("circle", ["--lockstep", *PAPER], ["--config", str(paper_gains)], log_dir=work / "logs")
     flight.load_control(work / "csv")
     return flight
 
@@ -240,7 +241,7 @@ def test_wall_clock_jump_mid_flight_changes_nothing_in_control(tmp_path, nominal
         proc.send_signal(signal.SIGUSR1)
 
     program = (sys.executable, str(REPO / "tests" / "wall_clock_jump.py"), str(jump), "--")
-    flight = fly("circle", ["--lockstep"], ["--config", str(paper_gains)], log_dir=tmp_path / "logs",
+    flight = fly("circle", ["--lockstep", *PAPER], ["--config", str(paper_gains)], log_dir=tmp_path / "logs",
                  during=jump_at_mission, program=program)
     assert flight.returncode == 0, flight.stdout + flight.stderr
     assert "wall clock jumped" in flight.stdout

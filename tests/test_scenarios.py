@@ -17,7 +17,7 @@ from sitl_mock.vehicle import load_vehicle
 ROOT = Path(__file__).resolve().parent.parent
 from companion.tools.simulate import make_controller, metrics_window  # noqa: E402
 
-VEHICLE = load_vehicle("default")
+VEHICLE = load_vehicle("paper")          # the paper's ideal vehicle: these reproduce the paper
 
 
 def paper_flight(name):

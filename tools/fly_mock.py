@@ -48,16 +48,19 @@ PROG = "companion-fly-mock"
 NO_REMOTE = 0         # a mock link with this remote port sends nothing until a client has spoken to it
 
 
-def start_mock_process(args, stdout, onboard_remote: int = NO_REMOTE, timeout: float = 60.0):
-    """``python -m sitl_mock`` on free local ports it binds itself: (process, {"gcs": port, "onboard": port}).
+def start_mock_process(args, stdout, onboard_remote: int = NO_REMOTE, display_remote: int = NO_REMOTE,
+                       timeout: float = 60.0):
+    """``python -m sitl_mock`` on free local ports it binds itself: (process, {"gcs", "onboard", "display": port}).
 
     No port is picked before the process binds it, so no other process can take it in between.
-    Clients send first (udpout to these ports); the mock then answers them (PX4's latching).
+    Clients send first (udpout to these ports); the mock then answers them (PX4's latching). SIH's
+    truth goes to ``display_remote`` (a port the caller has bound already, e.g. a TruthRecorder's).
     """
     port_file = Path(tempfile.mkstemp(prefix="sitl_mock_ports_", suffix=".json")[1])
     port_file.unlink()
     proc = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", "0", "--onboard-port", "0",
-                             "--gcs-remote-port", str(NO_REMOTE), "--onboard-remote-port", str(onboard_remote),
+                             "--display-port", "0", "--gcs-remote-port", str(NO_REMOTE),
+                             "--onboard-remote-port", str(onboard_remote), "--display-remote-port", str(display_remote),
                              "--port-file", str(port_file), *args],
                             cwd=REPO, stdout=stdout, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     deadline = time.monotonic() + timeout

@@ -173,7 +173,7 @@ def summary_counts(stdout: str) -> dict[str, int]:
 
 
 def fuzzed_flight(frames: int, seed: int, mission: str = "paper_takeoff_hover_land", repeat: int = 1,
-                  log_dir: Path | None = None, companion_args=()):
+                  log_dir: Path | None = None, companion_args=(), mock_args=()):
     """Fly with the fuzzer running; (flight, fuzzer)."""
     holder = {}
 
@@ -189,7 +189,7 @@ def fuzzed_flight(frames: int, seed: int, mission: str = "paper_takeoff_hover_la
         holder["fuzzer"] = fuzzer
         fuzzer.thread.start()
 
-    flight = fly(mission, ["--lockstep"], ["--repeat", str(repeat), *companion_args], log_dir=log_dir,
+    flight = fly(mission, ["--lockstep", *mock_args], ["--repeat", str(repeat), *companion_args], log_dir=log_dir,
                  during=during, timeout=600)
     fuzzer = holder["fuzzer"]
     fuzzer.stop.set()
@@ -228,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mission", default="circle")
     p.add_argument("--repeat", type=number(1, 1000, int), default=3, help="missions flown while the frames arrive")
     p.add_argument("--config", default=None, help="the companion's --config")
+    p.add_argument("--vehicle", default="default", help="the mock's vehicle (default: PX4's SIH quad; paper)")
     return p
 
 
@@ -242,12 +243,14 @@ def _main(argv) -> int:
     import tempfile
     work = Path(tempfile.mkdtemp(prefix="fuzz_"))
     extra = ("--config", args.config) if args.config else ()
-    nominal = fly(args.mission, ["--lockstep"], ["--repeat", str(args.repeat), *extra], log_dir=work / "nominal")
+    vehicle = ("--vehicle", args.vehicle)
+    nominal = fly(args.mission, ["--lockstep", *vehicle], ["--repeat", str(args.repeat), *extra],
+                  log_dir=work / "nominal")
     if nominal.returncode != 0 or nominal.log_path is None:
         raise RuntimeError(f"the flight without frames failed (exit {nominal.returncode}): "
                            f"{(nominal.stderr.strip().splitlines() or ['no output'])[-1]}")
     nominal_rms = max(_mission_rms(nominal.load_control(work / "nominal_csv")))
-    flight, fuzzer = fuzzed_flight(args.frames, args.seed, args.mission, args.repeat, work / "logs", extra)
+    flight, fuzzer = fuzzed_flight(args.frames, args.seed, args.mission, args.repeat, work / "logs", extra, vehicle)
     print(f"companion exit {flight.returncode}, wall {flight.wall_time:.1f} s; frames sent {fuzzer.count}:")
     if flight.log_path is None:
         raise RuntimeError("the fuzzed flight left no log")

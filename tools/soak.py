@@ -11,7 +11,8 @@ Goals (issue 10): RSS flat within 5 MB after the first mission; latency p99 flat
 (every 10-minute window within 20 % of their median); the last mission's tracking error within 10 %
 of the first's; no growth of m_hat drift (the last mission's final m_hat within 1 % of the first's).
 
-The mock flies without disturbance by default (``--disturbance``): the paper's disturbance is a
+The mock flies the paper's ideal vehicle without disturbance by default (``--vehicle``,
+``--disturbance``): the SIH vehicle's estimate error is random, and the paper's disturbance is a
 function of simulated time, so each mission meets it at another phase, and the mission-phase RMS
 then cycles over 8 missions between 1.8 and 7.0 cm (m_hat between 0.984 and 1.014 kg) with no
 trend: first against last would compare two different flights. Without it every mission is the
@@ -130,7 +131,8 @@ def lockstep_config(base: Path | None, out: Path) -> Path:
 
 
 def soak(sim_seconds: float, mission: str = "paper_takeoff_hover_land", rate: float = 100.0,
-         log_dir: Path | None = None, mock_args=("--disturbance", "none"), config: Path | None = None,
+         log_dir: Path | None = None, mock_args=("--disturbance", "none", "--vehicle", "paper"),
+         config: Path | None = None,
          echo: bool = False) -> SoakResult:
     """Fly ``mission`` repeatedly for about ``sim_seconds`` of simulated time and measure (``config``:
     the companion's, with ``lockstep_config``'s limits)."""
@@ -210,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "lockstep_config)")
     p.add_argument("--disturbance", default="none", choices=("none", "paper", "wind", "gusts"),
                    help="the mock's disturbance (default none: every mission the same flight)")
+    p.add_argument("--vehicle", default="paper",
+                   help="the mock's vehicle (default paper, the ideal one with a perfect estimate: every mission "
+                        "the same flight; default = PX4's SIH quad with its estimate's error model)")
     return p
 
 
@@ -222,7 +227,8 @@ def _main(argv) -> int:
     load_mission(args.mission)                    # a bad name: one line now, not after the mock started
     print(f"soak: {args.hours:g} simulated hours of {args.mission} at {args.rate:g} Hz, load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
-    r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True, mock_args=("--disturbance", args.disturbance),
+    r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True,
+             mock_args=("--disturbance", args.disturbance, "--vehicle", args.vehicle),
              config=Path(args.config) if args.config else None)
     if r.returncode != 0:
         print(f"the companion ended with exit {r.returncode}:\n{r.tail}")
