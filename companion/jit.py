@@ -144,7 +144,7 @@ def _exercise() -> None:
     for name in ("msmc", "cascade", "geometric"):
         step = ControlStep(companion_controller(name, gains), cfg, 100.0, TimeSync())
         step.warm_up(FlightSequence(mission, cfg, AutopilotStatus()))
-    for vehicle_name in ("default", "sih"):
+    for vehicle_name in ("default", "paper"):
         vehicle = load_vehicle(vehicle_name)
         server.warm_up(vehicle)
         for model in MODELS:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from companion.jit import njit
 
 from companion.mrp import mrp_integrate
 from sitl_mock.vehicle import Vehicle

@@ -61,11 +61,18 @@ def _same(a, b) -> bool:
     return a == b
 
 
-@pytest.mark.parametrize("cls", codec.PACKED, ids=lambda c: c.msgname)
+STREAMED = ("ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+            "ATTITUDE_TARGET", "SERVO_OUTPUT_RAW", "POSITION_TARGET_LOCAL_NED", "HIL_STATE_QUATERNION", "TIMESYNC",
+            "ALTITUDE", "VFR_HUD", "HEARTBEAT", "EXTENDED_SYS_STATE", "SYS_STATUS", "STATUSTEXT", "PARAM_VALUE")
+PACKABLE = tuple(codec.PACKED) + tuple(getattr(mavlink2, f"MAVLink_{n.lower()}_message") for n in STREAMED)
+
+
+@pytest.mark.parametrize("cls", PACKABLE, ids=lambda c: c.msgname)
 @pytest.mark.parametrize("special", [False, True])
 def test_packed_frames_are_pymavlinks(cls, special):
-    """Byte for byte, with MAVLink 2's trailing-zero truncation, extensions, NaN and infinities."""
-    pack = codec.PACK[cls.id]
+    """Byte for byte, with MAVLink 2's trailing-zero truncation, extensions, NaN and infinities; the hot
+    messages and the ones the mock streams (``codec.packer``)."""
+    pack = codec.packer(cls.msgname)
     for seed in RNG_SEEDS:
         rng = np.random.default_rng(seed)
         args = _random_fields(cls, rng, special)

@@ -30,7 +30,7 @@ from sitl_mock.inprocess import fly
 from sitl_mock.plant import Plant
 from sitl_mock.vehicle import load_vehicle
 from companion import jit
-vehicle = load_vehicle("sih")
+vehicle = load_vehicle("default")
 out = {"aot": jit.AHEAD_OF_TIME, "numba": "numba" in sys.modules}
 for name in ("msmc", "cascade", "geometric"):
     rec = fly(load_mission("circle"), make_controller(name, vehicle=vehicle, mass=0.8), Plant(vehicle, Disturbance("paper")),

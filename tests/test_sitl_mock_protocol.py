@@ -153,7 +153,8 @@ def test_timesync_reply_in_boot_nanoseconds(mock):
 
 
 def test_fast_encoders_frame_as_pymavlink_does():
-    """The mock's direct encoders give byte-identical frames to pymavlink's, with running sequence numbers."""
+    """The mock's encoders (companion.codec's packers) give byte-identical frames to pymavlink's, with running
+    sequence numbers."""
     import numpy as np
     from sitl_mock import mavlink_io as mio
 
@@ -164,16 +165,15 @@ def test_fast_encoders_frame_as_pymavlink_does():
             self.faults = mio.Faults()
             self.counters = dict(sent=0, messages=3, malformed=0, bad_crc=0)
 
-        def _passes(self, now):
-            return True
+        def _withheld(self, now, msg_id=-1):
+            return False
 
         def _deliver(self, data, now):
             self.frames.append(data)
-            self.mav.seq = (self.mav.seq + 1) % 256
 
     link = Capture()
-    link.send_fields = lambda name, now, *fields: mio.Link.send_fields(link, name, now, *fields)
-    link.send = lambda msg, now: mio.Link.send(link, msg, now)
+    for name in ("send_fields", "send_packed", "send", "_next_seq"):
+        setattr(link, name, getattr(mio.Link, name).__get__(link))
     v3, q = np.array([0.1, -0.2, 0.3]), np.array([0.9, 0.1, -0.2, 0.37])
     mio.send_heartbeat(link, 1.0, 2, 129, 393216, 4)
     mio.send_attitude(link, 1.0, v3, v3)
