@@ -48,9 +48,14 @@ MSG_HEARTBEAT = 0
 
 # -- setups --------------------------------------------------------------------------------------
 class Setup:
-    """How PX4's estimator is fed during a flight; the base class is PX4's default (GPS-grade EKF2)."""
+    """How PX4's estimator is fed during a flight; the base class is PX4's default (GPS-grade EKF2).
+
+    ``truth_rate_hz``: the rate to ask SIH's truth at (None: PX4's 25 Hz); ``companion_config``: the
+    companion's --config for flights in the setup that name none (None: config/companion.toml)."""
 
     name = "gps"
+    truth_rate_hz: float | None = None
+    companion_config = None
 
     def prepare(self, px4: Px4Sitl) -> Px4Sitl:
         """Configure the freshly booted PX4 (parameters, reboot); returns the PX4 to fly."""
@@ -62,21 +67,26 @@ class Setup:
     def stop(self) -> None:
         """Stop it (always called, also after a failure)."""
 
+    def report(self) -> dict:
+        """What the setup did, for the flight's record (JSON-able)."""
+        return {}
+
 
 class GpsSetup(Setup):
     """PX4 SIH as it boots: EKF2 on simulated IMU, baro, magnetometer and GPS (20-40 cm from truth)."""
 
 
-SETUPS: dict[str, type[Setup]] = {"gps": GpsSetup}
-PLANNED_SETUPS = {"mocap": "the mocap-grade setup (external-vision ODOMETRY to EKF2) is built on branch mocap; "
-                           "register it in tools/px4_flight.SETUPS"}
+def _mocap_setup() -> Setup:
+    from companion.tools.px4_mocap import MocapSetup      # it builds on this module
+    return MocapSetup()
+
+
+SETUPS = {"gps": GpsSetup, "mocap": _mocap_setup}
 
 
 def make_setup(name: str) -> Setup:
     if name in SETUPS:
         return SETUPS[name]()
-    if name in PLANNED_SETUPS:
-        raise ValueError(f"setup {name!r} is not available here: {PLANNED_SETUPS[name]}")
     raise ValueError(f"setup must be one of {', '.join(SETUPS)}, got {name!r}")
 
 
@@ -188,6 +198,7 @@ class Px4Flight:
     action_time: float | None = None     # wall time [unix s] the action was taken
     exit_time: float | None = None       # wall time [unix s] the companion ended
     gcs_heartbeats: list = field(default_factory=list)
+    setup_report: dict = field(default_factory=dict)
     error: str = ""
 
     def line_time(self, needle: str) -> float | None:
@@ -195,18 +206,22 @@ class Px4Flight:
         return next((t for t, line in self.lines if needle in line), None)
 
 
-def _companion_command(spec: FlightSpec, px4: Px4Sitl, log_dir: Path) -> list[str]:
+def _companion_command(spec: FlightSpec, px4: Px4Sitl, log_dir: Path, setup: Setup) -> list[str]:
+    config = [] if "--config" in spec.companion_args or setup.companion_config is None else \
+        ["--config", str(setup.companion_config)]
     return [sys.executable, "-m", "companion.cli", "--connect", px4.connect, "--yes", "--mission", spec.mission,
-            "--controller", spec.controller, "--log-dir", str(log_dir), *spec.companion_args]
+            "--controller", spec.controller, "--log-dir", str(log_dir), *config, *spec.companion_args]
 
 
-def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: bool = False) -> Px4Flight:
-    """Fly ``spec`` on a fresh PX4 and return the outcome; PX4, truth and helpers are always stopped."""
+def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: bool = False,
+            setup: Setup | None = None) -> Px4Flight:
+    """Fly ``spec`` on a fresh PX4 and return the outcome; PX4, truth and helpers are always stopped.
+    ``setup`` replaces the one ``spec.setup`` names (e.g. one configured otherwise)."""
     if spec.action is not None and spec.action not in ACTIONS:
         raise ValueError(f"action must be one of {', '.join(ACTIONS)}, got {spec.action!r}")
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="px4_flight_"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    setup = make_setup(spec.setup)
+    setup = setup or make_setup(spec.setup)
     t0 = time.monotonic()
     px4 = truth = gcs = proc = None
     flight = Px4Flight(spec, None, "", "", None, None, "", -1, 0.0)
@@ -214,12 +229,12 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
         px4 = start_px4()
         flight.instance = px4.instance
         px4 = setup.prepare(px4)
-        truth = TruthRecorder(px4)
+        truth = TruthRecorder(px4, rate_hz=setup.truth_rate_hz)
         truth.start()
         setup.start(px4, truth)
         if spec.gcs or spec.action is not None:
             gcs = Gcs(px4, sticks=spec.action == "gcs_posctl")
-        proc = subprocess.Popen(_companion_command(spec, px4, log_dir), cwd=REPO, stdout=subprocess.PIPE,
+        proc = subprocess.Popen(_companion_command(spec, px4, log_dir, setup), cwd=REPO, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
         reader = threading.Thread(target=_read_lines, args=(proc, flight, gcs), daemon=True)
         reader.start()
@@ -244,6 +259,7 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
             gcs.close()
             flight.gcs_heartbeats = list(gcs.heartbeats)
         setup.stop()
+        flight.setup_report = setup.report()
         if truth is not None:
             truth.stop()
             flight.truth = truth.trace() if len(truth) else None
@@ -289,7 +305,7 @@ def _save(flight: Px4Flight, log_dir: Path) -> None:
         "mission": spec.mission, "controller": spec.controller, "setup": spec.setup, "action": spec.action,
         "returncode": flight.returncode, "error": flight.error, "instance": flight.instance,
         "action_time": flight.action_time, "exit_time": flight.exit_time, "wall_time": flight.wall_time,
-        "log": flight.log_path.name if flight.log_path else None}, indent=1))
+        "setup_report": flight.setup_report, "log": flight.log_path.name if flight.log_path else None}, indent=1))
     if flight.truth is not None:
         tr = flight.truth
         np.savez(log_dir / "truth.npz", time=tr.time, position=tr.position, velocity=tr.velocity, q=tr.q,
