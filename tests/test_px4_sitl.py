@@ -16,8 +16,9 @@ Bounds, from physics and the issue's goals (docs/results.md, "Real PX4"), never 
   EKF2's velocity error, correlated over ~1.3 s (docs/derivation.md) and different in every flight,
   so an RMS over a window of T s rests on N = T / 1.3 s independent values and the ratio of two
   flights is allowed 3 sigma, 1 + 3/sqrt(N) (rate_tolerance). A limit cycle is 5-10 x;
-- no spectral peak that stands out: the roll + pitch rate PSD at its peak <= 10 x the median of its
-  neighbouring bins (a line; a closed loop's smooth response gives 1-3);
+- no spectral line: the roll + pitch rate PSD nowhere above 0.5 Hz more than 10 x the power law
+  fitted through its neighbouring bins (flight_metrics.rate_spectrum; a closed loop's red response
+  gives 1-4, tests/test_flight_metrics.py);
 - truth and estimate share one clock: on the moving missions, the wall-clock shift that best matches
   them is within CLOCK_MATCH_S (both are stamped on receipt on one machine; a misalignment would be
   hundreds of ms), and after the arming alignment they stay within GPS_GRADE_M (the README's
@@ -41,6 +42,7 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 
 from companion.tools import px4_sitl  # noqa: E402
+from companion.tools.flight_metrics import LINE_MAX as PEAK_MAX  # noqa: E402
 from companion.tools.flight_metrics import (FlightLog, arm_offset, estimate_lag, flight_figures, ground_level,  # noqa: E402
                             interpolate, read_tlog, settled_window)
 from companion.tools.px4_flight import POSCTL_MAIN_MODE, FlightSpec, fly_many  # noqa: E402
@@ -52,7 +54,6 @@ TOUCHDOWN_MAX = 0.5          # m/s by truth, the issue's goal
 TRACKING_RATIO = 0.5         # MSMC estimate-vs-reference RMS / PX4's own position control's
 STEP_RATIO = 1.0             # the same on paper_stabilize's step (module docstring)
 RATE_CORRELATION_S = 1.3     # s, correlation time of EKF2's velocity error, which drives the slow rate activity
-PEAK_MAX = 10.0              # PSD peak / octave background
 GPS_GRADE_M = 1.0            # m, truth vs estimate RMS in flight
 CLOCK_MATCH_S = 0.15         # s, about four truth samples
 COM_OF_LOSS_T = 1.0          # s, PX4's offboard-loss timeout (px4-offboard-facts section 2)
