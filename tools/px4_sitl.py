@@ -381,7 +381,7 @@ class TruthRecorder:
 
     def trace(self, origin: tuple[float, float, float] | None = None) -> TruthTrace:
         """Everything recorded so far; positions relative to ``origin`` (lat, lon, alt) or the first sample."""
-        rows = np.array(self._rows, dtype=float).reshape(-1, 15)
+        rows = np.array(list(self._rows), dtype=float).reshape(-1, 15)   # a snapshot: the thread appends
         if origin is None:
             origin = tuple(rows[0, 1:4]) if len(rows) else (0.0, 0.0, 0.0)
         pos = geodetic_to_ned(rows[:, 1], rows[:, 2], rows[:, 3], *origin) if len(rows) else np.zeros((0, 3))
