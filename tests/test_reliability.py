@@ -148,7 +148,10 @@ duration = 3.0
 def test_second_companion_never_controls_an_occupied_vehicle(tmp_path, companion_toml):
     """While one companion flies (a long hover, ended by Ctrl-C), two more start with --yes: on the mock's
     GCS link (it answers them: they see the vehicle armed in OFFBOARD) and on its onboard link (it
-    answers only the companion that spoke first). Both refuse and send nothing that acts."""
+    answers only the companion that spoke first). Both refuse and send nothing that acts.
+    The first companion's telemetry limit is the lockstep soak's (tools/soak.py lockstep_config): the
+    two start-ups mid-flight load the 2-core machine, and in lockstep a wall-clock gap in telemetry
+    is the scheduler's, not the link's (the default 0.3 s ended the flight at load 7)."""
     config = str(_config(companion_toml, takeover_wait=1.0, heartbeat_timeout=1.0))
     mission = tmp_path / "long_hover.toml"
     mission.write_text(LONG_HOVER)
@@ -162,7 +165,8 @@ def test_second_companion_never_controls_an_occupied_vehicle(tmp_path, companion
             second[name] = (p, *p.communicate(timeout=60))
         proc.send_signal(signal.SIGINT)
 
-    flight = fly(str(mission), ["--lockstep", *PAPER], ["--config", str(companion_toml())], log_dir=tmp_path / "first",
+    first = companion_toml(replace=(("stale_timeout = 0.3", "stale_timeout = 2.0"),))
+    flight = fly(str(mission), ["--lockstep", *PAPER], ["--config", str(first)], log_dir=tmp_path / "first",
                  during=intrude)
     assert flight.returncode == 1 and "landing under control" in flight.stdout, flight.stdout + flight.stderr
     assert "phase: disarmed" in flight.stdout
