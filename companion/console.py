@@ -89,3 +89,20 @@ def writable_dir(path, option: str):
     except OSError as exc:
         raise UsageError(f"{option} {str(path)[:80]!r}: cannot write there ({exc.strerror or exc})") from None
     return path
+
+
+def writable_file(path, option: str):
+    """``path`` as a Path of a file that can be written now (its folder exists, it is no folder), else
+    a UsageError naming ``option``: checked before a long run, not after it."""
+    from pathlib import Path
+    import os
+    if not str(path).strip():
+        raise UsageError(f"{option}: expected a file name, got {str(path)!r}")
+    path = Path(path)
+    try:
+        writable = not path.is_dir() and path.parent.is_dir() and os.access(path.parent, os.W_OK)
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"{option} {str(path)[:80]!r}: {getattr(exc, 'strerror', None) or exc}") from None
+    if not writable:
+        raise UsageError(f"{option} {str(path)[:80]!r}: cannot write a file there")
+    return path

@@ -70,7 +70,8 @@ def hostile_files(tmp_path, monkeypatch):
 
 def _programs(tmp: Path):
     from companion import cli
-    from companion.tools import bench, bench_mock, compare, demo, fly_mock, identify_rate_loop, log2csv, simulate
+    from companion.tools import (bench, bench_mock, compare, demo, fleet, fly_mock, fuzz_mavlink, identify_rate_loop,
+                                 log2csv, simulate, soak)
     from sitl_mock import cli as mock_cli
     garbage = str(tmp / "garbage.bin")
     fast = tmp / "fast.toml"
@@ -97,11 +98,15 @@ def _programs(tmp: Path):
         ("fly_mock", fly_mock.main, fly_mock.build_parser(), ["--mission", "no_such_mission"], (), None),
         ("identify_rate_loop", identify_rate_loop.main, identify_rate_loop.build_parser(), [garbage], (),
          lambda v: [v]),
+        # the long runs: a base that is refused before any process starts (--json checked first in fleet)
+        ("soak", soak.main, soak.build_parser(), ["--mission", "no_such_mission"], (), None),
+        ("fuzz_mavlink", fuzz_mavlink.main, fuzz_mavlink.build_parser(), ["--mission", "no_such_mission"], (), None),
+        ("fleet", fleet.main, fleet.build_parser(), ["--json", "{dir}/no/such/folder/file"], ("--json",), None),
     ]
 
 
 PROGRAMS = ["companion", "companion --connect", "sitl-mock", "log2csv", "simulate", "compare", "demo", "bench",
-            "bench_mock", "fly_mock", "identify_rate_loop"]
+            "bench_mock", "fly_mock", "identify_rate_loop", "soak", "fuzz_mavlink", "fleet"]
 
 
 @pytest.mark.parametrize("program", PROGRAMS)

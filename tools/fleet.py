@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.console import Parser, number, run as run_main
+from companion.console import Parser, number, run as run_main, writable_file
 from companion.flight import Phase
 from companion.flightlog import CONTROL_INDEX, read_control
 from companion.tools.fly_mock import COMPANION, stop_process
@@ -165,6 +165,8 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = build_parser().parse_args(argv)
+    if args.json is not None:
+        writable_file(args.json, "--json")         # one line now, not after minutes of flight
     work = Path(tempfile.mkdtemp(prefix="fleet_"))
     instances, locks = reserve(args.vehicles)
     try:

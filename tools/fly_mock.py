@@ -190,6 +190,25 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     return Flight(comp.returncode, "".join(head) + out, err, mock_output, logs[-1] if logs else None, wall)
 
 
+def check_inputs(mission: str | None = None, config: str | None = None, vehicle: str | None = None) -> None:
+    """A bad mission, companion ``--config`` or mock ``--vehicle`` as one line now (exit 2), before any
+    process starts and not minutes into a run."""
+    from companion.config import ConfigError
+    from companion.console import existing_file
+    from companion.mission import load_mission
+    from companion.settings import load_settings
+    from sitl_mock.vehicle import load_vehicle
+    if mission is not None:
+        load_mission(mission)
+    if config is not None:
+        load_settings(existing_file(config, "--config"))
+    if vehicle is not None:
+        try:
+            load_vehicle(vehicle)
+        except ConfigError as exc:
+            raise UsageError(f"--vehicle {exc}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--mission", default="paper_takeoff_hover_land")

@@ -36,7 +36,7 @@ import numpy as np
 
 from companion import codec  # noqa: F401  (MAVLINK20 and the common dialect first)
 from companion.console import Parser, number, run as run_main
-from companion.tools.fly_mock import fly
+from companion.tools.fly_mock import check_inputs, fly
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 KINDS = ("random", "truncated", "bad_crc", "wrong_target", "nan_command", "second_sender", "param_set",
@@ -238,8 +238,7 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = build_parser().parse_args(argv)
-    from companion.mission import load_mission
-    load_mission(args.mission)
+    check_inputs(args.mission, args.config, args.vehicle)      # one line now, not after the mock started
     import tempfile
     work = Path(tempfile.mkdtemp(prefix="fuzz_"))
     extra = ("--config", args.config) if args.config else ()

@@ -39,12 +39,12 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.console import Parser, number, run as run_main
+from companion.console import Parser, number, run as run_main, writable_file
 from companion.flight import Phase, mission_trajectory
 from companion.flightlog import CONTROL_INDEX, read_control
 from companion.mission import load_mission
 from companion.settings import load_settings
-from companion.tools.fly_mock import fly
+from companion.tools.fly_mock import check_inputs, fly
 
 WINDOW_S = 600.0                 # latency percentiles per 10 simulated minutes
 SEQUENCE_S = 2.5                 # simulated seconds a mission spends streaming, switching, arming, disarming
@@ -224,7 +224,9 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = build_parser().parse_args(argv)
-    load_mission(args.mission)                    # a bad name: one line now, not after the mock started
+    check_inputs(args.mission, args.config, args.vehicle)      # one line now, not after the mock started
+    if args.json is not None:
+        writable_file(args.json, "--json")
     print(f"soak: {args.hours:g} simulated hours of {args.mission} at {args.rate:g} Hz, load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
     r = soak(args.hours * 3600.0, args.mission, args.rate, echo=True,
