@@ -172,7 +172,7 @@ class Companion:
                 break
             self.say(f"mission {number} of {self.opt.repeat}")
             self.flight = FlightSequence(self.mission, self.cfg, self.status)
-            self.step.stats = type(self.step.stats)()
+            self.step.new_flight()
             if not self._wait_ready():
                 return EXIT_ABORTED
             problems = self._preflight_report(False)

@@ -67,6 +67,15 @@ class ControlStep:
         self.predictor.predict(probe, 0.0, 0.02, 1.0)
         self.predictor.clear()
 
+    def new_flight(self) -> None:
+        """The next flight from the ground in the same process (``--repeat``) starts as a fresh process
+        would: the estimates at their configured initial values, no predictor history, fresh error
+        statistics. What a landing's ground contact did to the estimates (m_hat, kv_hat) stays with
+        that flight; carried into the next take-off it ratcheted kv_hat up with every mission."""
+        self.controller.reset()
+        self.predictor.clear()
+        self.stats = ErrorStats()
+
     def due(self, t: float, kind: SetpointKind = SetpointKind.CONTROL) -> bool:
         """True if a state at autopilot time t [s] gets a step (at most ``rate``, on autopilot time;
         position targets for PX4's own control at the pace of ``px4_position``)."""
