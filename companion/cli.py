@@ -17,6 +17,7 @@ from companion.console import EXIT_USAGE, Parser, number, run, writable_dir
 _rate = number(1.0, 250.0, float, "Hz")
 _id = number(1, 255, int)
 _baud = number(50, 10_000_000, int, "bit/s")
+_repeat = number(1, 100_000, int, "missions")
 
 
 def _latency(text: str) -> str:
@@ -67,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "px4_position hands the reference to PX4's own position control)")
     p.add_argument("--latency-compensation", type=_latency, default=None, metavar="auto|off|SECONDS",
                    help="predict the state over the link latency (default: [link] of the config)")
+    p.add_argument("--repeat", type=_repeat, default=1, metavar="N",
+                   help="fly the mission N times, landing and disarming between them; the controller's "
+                        "estimates carry over (default 1)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
                    help="least severe lines shown and written (default info)")
@@ -84,6 +88,7 @@ def _main(argv: list[str] | None) -> int:
     try:
         from companion.app import Companion, Options
         from companion.controllers import companion_controller
+        from companion.flightlog import LogError
         from companion.link import LinkError
         from companion.mission import load_mission
         from companion.settings import DEFAULT_PATH, load_settings
@@ -103,11 +108,15 @@ def _main(argv: list[str] | None) -> int:
     options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
                       live_udp=args.live_udp, quiet=args.quiet, log_level=args.log_level, log_file=args.log_file,
+                      repeat=args.repeat,
                       config_file=str(args.config) if args.config else f"{DEFAULT_PATH} (default)")
     try:
         return Companion(options, cfg, controller, mission).run()
     except LinkError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except LogError as exc:
+        print(f"companion: error: --log-dir: {exc}; refusing to fly without a log", file=sys.stderr)
         return EXIT_USAGE
 
 

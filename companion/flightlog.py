@@ -15,6 +15,7 @@ operator lines are STATUSTEXT. All of these come from our own system/component.
 from __future__ import annotations
 
 import math
+import os
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -59,35 +60,113 @@ def control_columns() -> list[str]:
     return cols
 
 
+class LogError(OSError):
+    """The flight log cannot be created (one line: the path and the reason)."""
+
+
 class TlogWriter:
-    """Buffered .tlog writer: ``write(usec, packet)``, ``maybe_flush()`` (>= 1 Hz), ``close()``."""
+    """Buffered .tlog writer: ``write(usec, packet)``, ``maybe_flush()`` (>= 1 Hz), ``sync()``, ``close()``.
+
+    A log that cannot be created raises ``LogError``. A write that fails later (disk full, file size
+    limit) sets ``error`` (one line) and ends the writing; the caller decides (the companion never
+    arms without a log, and lands when it loses it in flight).
+    """
 
     def __init__(self, path: str | Path, flush_period: float = 0.5):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("wb", buffering=1 << 16)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = self.path.open("wb", buffering=1 << 16)
+        except OSError as exc:
+            raise LogError(f"cannot create the flight log {self.path}: {exc.strerror or exc}") from None
         self._flush_period = flush_period
         self._last_flush = time.monotonic()
         self.records = 0
+        self.error: str | None = None
+
+    def _fail(self, exc: OSError) -> None:
+        self.error = f"cannot write the flight log {self.path}: {exc.strerror or exc}"
+        fh, self._fh = self._fh, None
+        try:
+            fh.close()
+        except OSError:
+            pass
 
     def write(self, usec: int, packet: bytes) -> None:
         if self._fh is None:
             return
-        self._fh.write(usec.to_bytes(8, "big"))
-        self._fh.write(packet)
+        try:
+            self._fh.write(usec.to_bytes(8, "big"))
+            self._fh.write(packet)
+        except OSError as exc:
+            self._fail(exc)
+            return
         self.records += 1
 
     def maybe_flush(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
         if self._fh is not None and now - self._last_flush >= self._flush_period:
-            self._fh.flush()
+            try:
+                self._fh.flush()
+            except OSError as exc:
+                self._fail(exc)
             self._last_flush = now
+
+    def sync(self) -> bool:
+        """Write everything so far through to the disk; False (and ``error``) if that failed."""
+        if self._fh is not None:
+            try:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+            except OSError as exc:
+                self._fail(exc)
+        return self.error is None
 
     def close(self) -> None:
         if self._fh is not None:
-            self._fh.flush()
-            self._fh.close()
+            try:
+                self._fh.flush()
+                self._fh.close()
+            except OSError as exc:
+                self._fail(exc)
             self._fh = None
+
+
+def read_control(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(autopilot time [s], records [n, DEBUG_ARRAY_SIZE]) of every control step in a .tlog, in order.
+
+    Fast (companion.codec, no pymavlink): hours of flight read in seconds. A log cut off by a killed
+    process reads up to its last whole record.
+    """
+    from companion import codec
+    data = Path(path).read_bytes()
+    decoder = codec.Decoder()
+    times, rows = [], []
+    i, n = 0, len(data)
+    array_id = mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
+    name = CONTROL_ARRAY_NAME.encode()
+    while i + 8 + codec.HEADER_V1 <= n:
+        j = i + 8
+        magic, length = data[j], data[j + 1]
+        if magic == codec.MAGIC_V2:
+            header = codec.HEADER_V2
+            size = header + length + 2 + (codec.SIGNATURE_LEN if data[j + 2] & codec.IFLAG_SIGNED else 0)
+            msg_id = data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16) if j + header <= n else -1
+        elif magic == codec.MAGIC_V1:
+            header = codec.HEADER_V1
+            size = header + length + 2
+            msg_id = data[j + 5]
+        else:
+            break                                 # not a tlog record: the file is damaged from here on
+        if j + size > n:
+            break
+        if msg_id == array_id:
+            msg = decoder.decode(msg_id, data[j:j + size], header)
+            if msg.name == name and msg.array_id == CONTROL_ARRAY_ID:
+                times.append(msg.time_usec * 1e-6)
+                rows.append(msg.data)
+        i = j + size
+    return np.array(times), np.array(rows, dtype=np.float64).reshape(-1, DEBUG_ARRAY_SIZE)
 
 
 def new_log_path(log_dir: str | Path) -> Path:

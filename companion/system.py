@@ -45,6 +45,7 @@ class AutopilotStatus:
     thrust_setpoint: float = math.nan      # normalised, from ATTITUDE_TARGET (PX4's own control's thrust)
     last_heartbeat: float | None = None
     heartbeats: int = 0
+    home: tuple[float, float, float] | None = None     # HOME_POSITION x, y, z [m, local NED]
 
     def on_heartbeat(self, msg, now: float) -> bool:
         """Record a heartbeat; True if mode or arming changed."""

@@ -103,14 +103,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--instance", type=number(0, 99, int), default=0,
                    help="PX4 SITL instance: ports 18570+N, 14580+N -> 14540+N, system id N+1")
     p.add_argument("--gcs-port", type=local_port, help="local UDP port of the GCS link (default 18570+N; 0 = any free)")
-    p.add_argument("--gcs-remote-port", type=port, default=14550, help="GCS link sends to this port (14550)")
+    p.add_argument("--gcs-remote-port", type=local_port, default=14550,
+                   help="GCS link sends to this port (14550; 0 = nowhere until a client speaks)")
     p.add_argument("--onboard-port", type=local_port,
                    help="local UDP port of the onboard link (default 14580+N; 0 = any free)")
-    p.add_argument("--onboard-remote-port", type=port, help="onboard link sends to this port (default 14540+N)")
+    p.add_argument("--onboard-remote-port", type=local_port,
+                   help="onboard link sends to this port (default 14540+N; 0 = nowhere until a client speaks)")
     p.add_argument("--display-port", type=local_port,
                    help="local UDP port of SIH's display link (default 19450+N; 0 = any free)")
-    p.add_argument("--display-remote-port", type=port,
-                   help="the display link sends SIH's truth (HIL_STATE_QUATERNION) to this port (default 19410+N)")
+    p.add_argument("--display-remote-port", type=local_port,
+                   help="the display link sends SIH's truth (HIL_STATE_QUATERNION) to this port (default 19410+N; "
+                        "0 = nowhere)")
     p.add_argument("--remote-host", type=_host, default="127.0.0.1", help="host the links send to until latched")
     p.add_argument("--bind", type=_host, default="0.0.0.0", help="address the links bind to")
     p.add_argument("--vehicle", default="default",
@@ -126,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds per lockstep period, a multiple of 0.002 (0.01)")
     p.add_argument("--lockstep-grace", type=number(0.0005, 10.0), default=0.05,
                    help="wall seconds to wait for a setpoint before advancing anyway (0.05)")
+    p.add_argument("--lockstep-spin", type=number(0.0, 0.1), default=0.0,
+                   help="wall seconds of busy polling for a setpoint before blocking (0: block at once)")
     p.add_argument("--seed", type=number(0, 2 ** 31 - 1, int), default=0, help="seed of noise, gusts, losses")
     p.add_argument("--quiet", action="store_true", help="no state-change lines on stdout")
     p.add_argument("--loss", type=number(0.0, 1.0), default=0.0, help="fraction of datagrams lost both ways")
@@ -176,7 +181,7 @@ def _main(argv: list[str] | None) -> int:
                   remote_host=args.remote_host, bind_host=args.bind, vehicle=vehicle, disturbance=args.disturbance,
                   wind=args.wind, turbulence=args.turbulence,
                   speed=args.speed, lockstep=args.lockstep, lockstep_period=args.lockstep_period,
-                  lockstep_grace=args.lockstep_grace, seed=args.seed, quiet=args.quiet,
+                  lockstep_grace=args.lockstep_grace, lockstep_spin=args.lockstep_spin, seed=args.seed, quiet=args.quiet,
                   loss_in=args.loss if args.loss_in is None else args.loss_in,
                   loss_out=args.loss if args.loss_out is None else args.loss_out, latency=args.latency,
                   blackouts=tuple(args.blackout), mass_changes=tuple(args.mass_change), gusts=tuple(args.gust),
@@ -202,16 +207,20 @@ def _main(argv: list[str] | None) -> int:
     if not args.quiet:
         g, o, d = server.links
         mode = "lockstep" if args.lockstep else f"speed {args.speed:g}"
+        def remote(link):
+            return f"{link.remote[0]}:{link.remote[1]}" if link.remote else "its first client"
         print(f"[sitl_mock] PX4 SITL stand-in: system {server.sysid}, vehicle {vehicle.name}, disturbance "
-              f"{args.disturbance}, {mode}; GCS link udp {g.local_port} -> {g.remote[0]}:{g.remote[1]}, "
-              f"onboard link udp {o.local_port} -> {o.remote[0]}:{o.remote[1]}, "
-              f"SIH display (truth) udp {d.local_port} -> {d.remote[0]}:{d.remote[1]}", flush=True)
+              f"{args.disturbance}, {mode}; GCS link udp {g.local_port} -> {remote(g)}, "
+              f"onboard link udp {o.local_port} -> {remote(o)}, SIH display (truth) udp {d.local_port} -> "
+              f"{remote(d) if d.remote else 'nowhere'}", flush=True)
     try:
         server.run()
     except KeyboardInterrupt:
         pass
     finally:
         server.close()
+        if not args.quiet:
+            print(f"[sitl_mock] exit: {server.cpu_line()}", flush=True)
     return 0
 
 

@@ -1,12 +1,15 @@
 """MAVLink I/O of the mock: UDP links with PX4's address latching, fault injection, and
 one encoder function per outgoing message. The only module that encodes or decodes MAVLink.
 
+Frames are split and checked by ``companion.codec`` (one datagram at a time). The streamed
+messages go out through its generated packers (``send_fields``), the few PX4 sends that pymavlink
+cannot encode through its ``frame``, the rare ones through pymavlink; SET_ATTITUDE_TARGET comes in
+through its generated parser. Every message sent takes the link's next sequence number, as PX4's do.
 Times are simulation seconds; outgoing timestamps are derived from them.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
 import socket
 import struct
@@ -14,8 +17,9 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from fastcrc import crc16
 from pymavlink.dialects.v20 import common as mavlink2
+
+from companion import codec
 
 MAX_DATAGRAM = 2048
 SETPOINT_IDS = (mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
@@ -36,64 +40,16 @@ MSG_IDS = {name[len("MAVLINK_MSG_ID_"):]: value for name, value in vars(mavlink2
 MSG_IDS.update({name: mid for name, (mid, _) in RAW_MESSAGES.items()})
 
 
-_HEADER = struct.Struct("<BBBBBBBHB")
-_CRC = struct.Struct("<H")
-
-
-def frame(mav, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
-    """A MAVLink 2 frame of ``payload`` from ``mav``'s system, component and sequence number (as pymavlink packs)."""
-    payload = payload.rstrip(b"\0") or b"\0"
-    body = _HEADER.pack(0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
-                        msg_id >> 16) + payload
-    crc = crc16.mcrf4xx(bytes((crc_extra,)), crc16.mcrf4xx(body[1:], 0xFFFF))
-    return body + _CRC.pack(crc)
-
-
-class Encoder:
-    """Packs one common-dialect message from its fields in pymavlink's ``*_encode`` order (trailing
-    extension fields may be left out, as there), without building a pymavlink message."""
-
-    def __init__(self, name: str):
-        cls = getattr(mavlink2, f"MAVLink_{name.lower()}_message")
-        self.msg_id, self.crc_extra, self.struct = cls.id, cls.crc_extra, cls.unpacker
-        self.orders = list(cls.orders)
-        self.lengths = [cls.array_lengths[w] for w in self.orders]
-        self.direct = self.orders == list(range(len(self.orders))) and not any(self.lengths)
-        signature = inspect.signature(getattr(mavlink2.MAVLink, f"{name.lower()}_encode"))
-        self.defaults = [p.default for p in list(signature.parameters.values())[1:]]
-
-    def payload(self, fields) -> bytes:
-        if len(fields) < len(self.defaults):
-            fields = (*fields, *self.defaults[len(fields):])
-        if self.direct:
-            return self.struct.pack(*fields)
-        wire = [None] * len(self.orders)
-        for value, position, length in zip(fields, self.orders, self.lengths):
-            wire[position] = (value, length)
-        flat = []
-        for value, length in wire:
-            if length:
-                flat.extend(value)
-            else:
-                flat.append(value)
-        return self.struct.pack(*flat)
-
-
-ENCODERS = {name: Encoder(name) for name in (
-    "ATTITUDE", "ATTITUDE_QUATERNION", "ODOMETRY", "HIGHRES_IMU", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
-    "ATTITUDE_TARGET", "SERVO_OUTPUT_RAW", "POSITION_TARGET_LOCAL_NED", "HIL_STATE_QUATERNION", "TIMESYNC",
-    "ALTITUDE", "VFR_HUD", "HEARTBEAT", "EXTENDED_SYS_STATE", "SYS_STATUS")}
-
-
 class RawMessage:
     """A MAVLink 2 message given by name (``RAW_MESSAGES``) and payload bytes; ``pack`` frames it."""
 
     def __init__(self, name: str, payload: bytes):
         self.msg_id, self.crc_extra = RAW_MESSAGES[name]
+        self.id = self.msg_id
         self.payload = payload
 
     def pack(self, mav) -> bytes:
-        return frame(mav, self.msg_id, self.crc_extra, self.payload)
+        return codec.frame(mav.seq, mav.srcSystem, mav.srcComponent, self.msg_id, self.crc_extra, self.payload)
 
 
 @dataclass
@@ -111,9 +67,12 @@ class Faults:
 
 
 class Link:
-    """One UDP MAVLink link: binds ``local_port``, sends to ``remote`` until latched."""
+    """One UDP MAVLink link: binds ``local_port``, sends to ``remote`` until latched.
 
-    def __init__(self, name: str, mode: str, local_port: int, remote: tuple[str, int], sysid: int, compid: int,
+    A ``remote`` of None (port 0) sends nothing until a client has spoken to the link.
+    """
+
+    def __init__(self, name: str, mode: str, local_port: int, remote: tuple[str, int] | None, sysid: int, compid: int,
                  faults: Faults | None = None, bind_host: str = "0.0.0.0"):
         self.name, self.mode = name, mode
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -125,12 +84,22 @@ class Link:
         self.latched = False
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        self.parser = codec.Parser()
+        self.decoder = codec.Decoder()
         self.faults = faults or Faults()
         self.inbox: deque = deque()
         self.outbox: deque = deque()
         self.setpoints_received = 0
+        self.frame_ids: frozenset = frozenset()   # messages sent once per lockstep period (the client's frames)
+        self.frames_lost = 0                      # of those, dropped by the simulated loss
         self.counters = dict(datagrams=0, messages=0, bad_crc=0, malformed=0, oversized=0, dropped_in=0,
-                             dropped_out=0, blacked_out=0, sent=0, send_errors=0)
+                             dropped_out=0, blacked_out=0, sent=0, send_errors=0, unaddressed=0,
+                             foreign_setpoints=0)
+
+    @property
+    def silent(self) -> bool:
+        """True while the link has nowhere to send (no remote configured and no client yet)."""
+        return self.remote is None
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -142,24 +111,18 @@ class Link:
         self.sock.close()
 
     def _parse(self, data: bytes) -> list:
-        mav = self.mav
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
-        try:
-            msgs = mav.parse_buffer(data) or []
-        except Exception:
-            self.counters["malformed"] += 1
-            return []
+        counts, c = self.parser.counts, self.counters
+        bad_crc, dropped = counts[codec.BAD_CRC], self.parser.dropped
         good = []
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                key = "bad_crc" if "CRC" in str(getattr(m, "reason", "")).upper() else "malformed"
-                self.counters[key] += 1
+        for msg_id, frame, header in self.parser.feed(data):
+            msg = self.decoder.decode(msg_id, frame, header)
+            if msg is None:
+                c["malformed"] += 1
             else:
-                good.append(m)
-        if mav.buf_len() > 0:
-            self.counters["malformed"] += 1
+                good.append(msg)
+        c["bad_crc"] += counts[codec.BAD_CRC] - bad_crc
+        if self.parser.dropped - dropped > counts[codec.BAD_CRC] - bad_crc:
+            c["malformed"] += 1
         return good
 
     def receive(self, now: float) -> list:
@@ -180,46 +143,68 @@ class Link:
                 c["oversized"] += 1
                 continue
             f = self.faults
-            if f.loss_in > 0.0 and f.rng.random() < f.loss_in:
+            lost = f.loss_in > 0.0 and f.rng.random() < f.loss_in
+            if lost:
                 c["dropped_in"] += 1
-                continue
             for m in self._parse(data):
-                c["messages"] += 1
                 if m.get_msgId() in SETPOINT_IDS:
-                    self.setpoints_received += 1
-                self.inbox.append((now + f.latency, m))
+                    # Only the client's own setpoints pace the lockstep clock; PX4 obeys anyone's (so does
+                    # the flight stack), but a second sender must not drive the simulation's time. One the
+                    # simulated loss drops still paces it: the client did answer (no wall-clock grace).
+                    if addr == self.remote and m.target_system in (self.mav.srcSystem, 0):
+                        self.setpoints_received += 1
+                    else:
+                        c["foreign_setpoints"] += 1
+                if not lost:
+                    c["messages"] += 1
+                    self.inbox.append((now + f.latency, m))
         out = []
         while self.inbox and self.inbox[0][0] <= now + 1e-12:
             out.append(self.inbox.popleft()[1])
         return out
 
-    def _passes(self, now: float) -> bool:
-        """False if the link's blackout or outgoing loss swallows the next message."""
+    def _withheld(self, now: float, msg_id: int = -1) -> bool:
+        """True if a message sent now is not sent: nowhere to send, blackout or simulated loss."""
+        if self.remote is None:
+            self.counters["unaddressed"] += 1
+            return True
         f = self.faults
         if f.blackouts and f.blacked_out(now):
             self.counters["blacked_out"] += 1
-            return False
+            return True
         if f.loss_out > 0.0 and f.rng.random() < f.loss_out:
             self.counters["dropped_out"] += 1
-            return False
-        return True
+            if msg_id in self.frame_ids:
+                self.frames_lost += 1
+            return True
+        return False
+
+    def _next_seq(self) -> int:
+        seq = self.mav.seq
+        self.mav.seq = (seq + 1) & 0xFF
+        return seq
 
     def send(self, msg, now: float) -> None:
-        """Encode and send ``msg`` (pymavlink or ``RawMessage``) now or after the link's latency."""
-        if self._passes(now):
-            self._deliver(msg.pack(self.mav), now)
+        """Encode (pymavlink) and send ``msg`` now or after the link's latency, subject to loss/blackout."""
+        if self._withheld(now, msg.id):
+            return
+        data = msg.pack(self.mav)
+        self._next_seq()
+        self._deliver(data, now)
+
+    def send_packed(self, pack, now: float, *fields) -> None:
+        """Send a message of ``companion.codec`` (``pack`` = its packer, ``fields`` in pymavlink's order)."""
+        if self._withheld(now, pack.msg_id):
+            return
+        self._deliver(pack(self._next_seq(), self.mav.srcSystem, self.mav.srcComponent, *fields), now)
 
     def send_fields(self, name: str, now: float, *fields) -> None:
-        """Send common-dialect message ``name`` from its ``*_encode`` fields through ``ENCODERS``."""
-        if self._passes(now):
-            enc = ENCODERS[name]
-            self._deliver(frame(self.mav, enc.msg_id, enc.crc_extra, enc.payload(fields)), now)
+        """Send common-dialect message ``name`` from its ``*_encode`` fields through ``companion.codec``."""
+        self.send_packed(codec.packer(name), now, *fields)
 
     def _deliver(self, data: bytes, now: float) -> None:
-        self.mav.seq = (self.mav.seq + 1) % 256
-        f = self.faults
-        if f.latency > 0.0:
-            self.outbox.append((now + f.latency, data))
+        if self.faults.latency > 0.0:
+            self.outbox.append((now + self.faults.latency, data))
             return
         self._sendto(data)
 

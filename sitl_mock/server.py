@@ -32,7 +32,7 @@ from sitl_mock.vehicle import Vehicle
 TICK = 0.002
 FLIGHT_STACK_EVERY = 2
 FLIGHT_STACK_DT = TICK * FLIGHT_STACK_EVERY
-LOCKSTEP_SPIN = 0.002
+LOCKSTEP_SPIN = 0.0       # s of busy polling for the setpoint before blocking: any spin starved the loaded 2-core machine
 PHYSICS_DT = 0.001
 EARTH_RADIUS = 6371000.0
 TURBULENCE_PERIOD_S = 1800.0   # the turbulence repeats after this (or the run's duration)
@@ -65,6 +65,7 @@ class Options:
     lockstep: bool = False
     lockstep_period: float = 0.01
     lockstep_grace: float = 0.05
+    lockstep_spin: float = LOCKSTEP_SPIN
     seed: int = 0
     quiet: bool = False
     loss_in: float = 0.0
@@ -127,12 +128,12 @@ class MockServer:
         display_port = opt.display_port if opt.display_port is not None else 19450 + i
         display_remote = opt.display_remote_port if opt.display_remote_port is not None else 19410 + i
         self.links = [
-            mio.Link("gcs", "normal", gcs_port, (opt.remote_host, opt.gcs_remote_port), self.sysid, self.compid,
-                     faults(), opt.bind_host),
-            mio.Link("onboard", "onboard", ob_port, (opt.remote_host, ob_remote), self.sysid, self.compid,
-                     faults(), opt.bind_host),
-            mio.Link("display", "display", display_port, (opt.remote_host, display_remote), self.sysid, self.compid,
-                     mio.Faults(), opt.bind_host),
+            mio.Link("gcs", "normal", gcs_port, (opt.remote_host, opt.gcs_remote_port) if opt.gcs_remote_port else None,
+                     self.sysid, self.compid, faults(), opt.bind_host),
+            mio.Link("onboard", "onboard", ob_port, (opt.remote_host, ob_remote) if ob_remote else None,
+                     self.sysid, self.compid, faults(), opt.bind_host),
+            mio.Link("display", "display", display_port, (opt.remote_host, display_remote) if display_remote else None,
+                     self.sysid, self.compid, mio.Faults(), opt.bind_host),
         ]
         self.streams = {link.name: Streams(link.mode) for link in self.links}
         self.telemetry = Telemetry()
@@ -142,6 +143,8 @@ class MockServer:
         self.statustext_id = 0
         self._last_report = None
         self.running = True
+        self.cpu_start = None
+        self.graces = 0
         self.ping_seq = 0
 
     # ---------------------------------------------------------------- output
@@ -307,6 +310,8 @@ class MockServer:
     def _emit_telemetry(self) -> None:
         tm = None
         for link in self.links:
+            if link.silent:
+                continue
             due = self.streams[link.name].due(self.t)
             if not due:
                 continue
@@ -390,6 +395,9 @@ class MockServer:
             extra_ok = all(v == 0 or not math.isfinite(v) for v in (p[2], p[3])) and (p[6] == 0)
             ok = extra_ok and math.isfinite(p[1]) and self.streams[link.name].set_interval(msg_id, p[1], t)
             result = fsm.ACCEPTED if ok else fsm.FAILED
+            if ok:
+                period = self.opt.lockstep_period + 1e-9
+                link.frame_ids = frozenset(m for m, iv in self.streams[link.name].intervals.items() if iv <= period)
         elif command == CMD_GET_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
             mio.send_message_interval(link, t, msg_id & 0xFFFF, self.streams[link.name].interval_us(msg_id))
@@ -490,6 +498,7 @@ class MockServer:
 
     def run(self) -> None:
         warm_up(self.vehicle)
+        self.cpu_start = time.process_time()
         self._report()
         if self.opt.lockstep:
             self._run_lockstep()
@@ -517,17 +526,24 @@ class MockServer:
             self.poll_input()
         self._emit_telemetry()
         consumed = sum(link.setpoints_received for link in self.links)
+        lost_seen = 0
         while self.running and self.t < self.opt.duration:
             start = time.monotonic()
             deadline = start + grace
-            spin_until = start + LOCKSTEP_SPIN
-            while True:
+            spin_until = start + self.opt.lockstep_spin
+            lost = sum(link.frames_lost for link in self.links)
+            while lost == lost_seen:           # a frame the simulated loss dropped gets no answer: no wait
                 self.poll_input()
                 received = sum(link.setpoints_received for link in self.links)
                 now = time.monotonic()
                 if received > consumed or now >= deadline:
+                    self.graces += received <= consumed
                     break
                 self.wait(0.0 if now < spin_until else deadline - now)
+            else:
+                self.poll_input()
+                received = sum(link.setpoints_received for link in self.links)
+            lost_seen = lost
             consumed = received
             for _ in range(ticks_per_period):
                 self.tick()
@@ -535,6 +551,13 @@ class MockServer:
     def close(self) -> None:
         for link in self.links:
             link.close()
+
+    def cpu_line(self) -> str:
+        """Simulated time and the CPU the loop used (after the warm-up), for the exit line."""
+        cpu = time.process_time() - self.cpu_start if self.cpu_start is not None else 0.0
+        return (f"simulated {self.t:.2f} s; cpu {cpu:.2f} s after start-up, {time.process_time():.2f} s in all"
+                + (f"; lockstep periods advanced without a setpoint after the grace: {self.graces}"
+                   if self.opt.lockstep else ""))
 
 
 def pressure_hpa(amsl_m: float) -> float:

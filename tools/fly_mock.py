@@ -45,10 +45,10 @@ def companion_config(path: Path, msmc: str = "", base: Path | None = None, fligh
 
 
 PROG = "companion-fly-mock"
-DISCARD_PORT = 9      # where a mock link sends until a client has spoken to it (nothing listens there)
+NO_REMOTE = 0         # a mock link with this remote port sends nothing until a client has spoken to it
 
 
-def start_mock_process(args, stdout, onboard_remote: int = DISCARD_PORT, display_remote: int = DISCARD_PORT,
+def start_mock_process(args, stdout, onboard_remote: int = NO_REMOTE, display_remote: int = NO_REMOTE,
                        timeout: float = 60.0):
     """``python -m sitl_mock`` on free local ports it binds itself: (process, {"gcs", "onboard", "display": port}).
 
@@ -59,7 +59,7 @@ def start_mock_process(args, stdout, onboard_remote: int = DISCARD_PORT, display
     port_file = Path(tempfile.mkstemp(prefix="sitl_mock_ports_", suffix=".json")[1])
     port_file.unlink()
     proc = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", "0", "--onboard-port", "0",
-                             "--display-port", "0", "--gcs-remote-port", str(DISCARD_PORT),
+                             "--display-port", "0", "--gcs-remote-port", str(NO_REMOTE),
                              "--onboard-remote-port", str(onboard_remote), "--display-remote-port", str(display_remote),
                              "--port-file", str(port_file), *args],
                             cwd=REPO, stdout=stdout, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -127,17 +127,21 @@ class Flight:
         return float(np.sqrt(np.mean(e * e))), float(np.max(e))
 
 
+COMPANION = (sys.executable, "-m", "companion.cli")
+
+
 def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple = ("--lockstep",),
         companion_args: list[str] | tuple = (), log_dir: Path | None = None, timeout: float = 240.0,
-        during=None, connect: str = "udpin") -> Flight:
+        during=None, connect: str = "udpin", program: list[str] | tuple = COMPANION) -> Flight:
     """Start the mock and the companion, wait for the companion to exit, stop the mock.
 
     ``during(proc_companion, ports)`` (optional) runs while the companion flies; ``ports`` has the
-    companion's UDP port ("onboard", udpin only), the mock's ("mock_gcs", "mock_onboard") and the
-    mock's output file ("mock_log"). ``connect``: "udpin" (the companion listens on a port it
+    companion's UDP port ("onboard", udpin only), the mock's ("mock_gcs", "mock_onboard"), the
+    mock's output file ("mock_log") and its process ("mock"). ``connect``: "udpin" (the companion listens on a port it
     binds, and the mock sends there, like PX4 SITL to 14540) or "udpout" (the companion sends to
     the mock's port first; needed with ``--latency`` in lockstep, whose first heartbeat waits for
-    the clock to start).
+    the clock to start). ``program``: the companion's command line before its options (e.g. under
+    ``prlimit``, or a wrapper script).
     """
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="companion_logs_"))
     mock_log = tempfile.NamedTemporaryFile(prefix="mock_", suffix=".log", delete=False)
@@ -145,8 +149,7 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     mock = comp = None
     head = []
     try:
-        command = [sys.executable, "-m", "companion.cli", "--mission", mission, "--yes", "--log-dir", str(log_dir),
-                   *companion_args, "--connect"]
+        command = [*program, "--mission", mission, "--yes", "--log-dir", str(log_dir), *companion_args, "--connect"]
         if connect == "udpin":
             # The companion binds a free port and says which; the mock then sends there (as PX4 to 14540).
             # That line is operator output, which --quiet silences; the output is captured here anyway.
@@ -169,7 +172,7 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         if during is not None and mock is not None:
             during(comp, {"onboard": companion_port, "mock_gcs": ports["gcs"], "mock_onboard": ports["onboard"],
-                          "mock_log": Path(mock_log.name)})
+                          "mock_log": Path(mock_log.name), "mock": mock})
         try:
             out, err = comp.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -187,6 +190,25 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     mock_output = Path(mock_log.name).read_text(errors="replace")
     Path(mock_log.name).unlink(missing_ok=True)
     return Flight(comp.returncode, "".join(head) + out, err, mock_output, logs[-1] if logs else None, wall)
+
+
+def check_inputs(mission: str | None = None, config: str | None = None, vehicle: str | None = None) -> None:
+    """A bad mission, companion ``--config`` or mock ``--vehicle`` as one line now (exit 2), before any
+    process starts and not minutes into a run."""
+    from companion.config import ConfigError
+    from companion.console import existing_file
+    from companion.mission import load_mission
+    from companion.settings import load_settings
+    from sitl_mock.vehicle import load_vehicle
+    if mission is not None:
+        load_mission(mission)
+    if config is not None:
+        load_settings(existing_file(config, "--config"))
+    if vehicle is not None:
+        try:
+            load_vehicle(vehicle)
+        except ConfigError as exc:
+            raise UsageError(f"--vehicle {exc}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
