@@ -117,7 +117,7 @@ class Companion:
                                         self._on_heartbeat, self._on_statustext)
             self.link.on_foreign = self.router.foreign
             if self.opt.live_udp is not None:
-                self.live = LiveStream(self.opt.live_udp)
+                self.live = LiveStream(self.opt.live_udp, lambda text: self.say(text, level=logging.WARNING))
             code = self._run()
         finally:
             if self.live is not None:

@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="companion TOML (thrust model, limits, geofence, ...; optional [msmc] overrides of "
                         "config/controller.toml); default config/companion.toml")
     p.add_argument("--rate", type=_rate, default=100.0, metavar="HZ", help="control rate, 1..250 Hz (default 100)")
-    p.add_argument("--log-dir", type=Path, default=Path("logs"), metavar="DIR", help="where the .tlog goes (default logs/)")
+    p.add_argument("--log-dir", default="logs", metavar="DIR", help="where the .tlog goes (default logs/)")
     p.add_argument("--sysid", type=_id, default=None, help="our system id (default: the vehicle's)")
     p.add_argument("--compid", type=_id, default=191, help="our component id (default 191, onboard computer)")
     p.add_argument("--dry-run", action="store_true", help="connect, check and report; send no control")

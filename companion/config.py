@@ -125,7 +125,7 @@ def from_table(cls: type, table: dict, where: str):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(table) - set(fields))
     if unknown:
-        raise ConfigError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(sorted(fields))})")
+        raise ConfigError(f"{where.rstrip(':')}: unknown key '{unknown[0]}' (known: {', '.join(sorted(fields))})")
     kwargs = {}
     for name, f in fields.items():
         key_where = f"{where} {name}" if where.endswith(":") else f"{where}.{name}"

@@ -67,6 +67,17 @@ def _vehicle_fields(name: str, vehicle) -> dict:
     return fields
 
 
+def check_overlay_tables(config_path) -> None:
+    """A gains overlay holds tables of config/controller.toml, or is a companion file (its tables):
+    any other table is a misspelling that would otherwise fly the defaults."""
+    from companion.settings import CompanionConfig
+    known = set(config.read_toml(config.CONFIG_DIR / "controller.toml"))
+    known |= {f.name for f in dataclasses.fields(CompanionConfig)}
+    unknown = sorted(set(config.read_toml(config_path)) - known)
+    if unknown:
+        raise ConfigError(f"{config_path}: unknown table [{unknown[0]}] (known: {', '.join(sorted(known))})")
+
+
 def make_controller(name: str, config_path=None, *, mass: float | None = None, inertia=None, vehicle=None,
                     table: str | None = None, **fields) -> Controller:
     """A fresh controller ``name`` (one of CONTROLLERS) from table ``table`` (default: ``name``).
@@ -76,6 +87,8 @@ def make_controller(name: str, config_path=None, *, mass: float | None = None, i
     if name not in CONTROLLERS:
         raise ConfigError(f"controller must be one of {', '.join(CONTROLLERS)}, got {name!r}")
     section = table or name
+    if config_path is not None:
+        check_overlay_tables(config_path)
 
     def load(cls):
         return config.load_overlaid(cls, config.CONFIG_DIR / "controller.toml", config_path, section)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import socket
+from collections.abc import Callable
 
 import numpy as np
 
@@ -14,14 +16,21 @@ VECTORS = ("pos", "pos_d", "omega_c", "s1", "s2")
 
 class LiveStream:
     """Sends ``timestamp``, ``phase``, ``thrust`` and, where finite, the vectors as ``{x, y, z}``;
-    ``m_hat`` and ``error`` on controller steps. Lost datagrams are never an error."""
+    ``m_hat`` and ``error`` on controller steps. Lost datagrams are never an error; an address that
+    cannot be sent to at all (no permission, no route) stops the stream and is told once to ``on_error``."""
 
-    def __init__(self, address: tuple[str, int]):
+    TRANSIENT = {errno.EAGAIN, errno.EWOULDBLOCK, errno.ENOBUFS, errno.ECONNREFUSED, errno.EINTR}
+
+    def __init__(self, address: tuple[str, int], on_error: Callable[[str], None] | None = None):
         self.address = address
+        self.on_error = on_error
+        self.stopped = False
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
 
     def send(self, t: float, phase: str, record: ControlRecord, controlled: bool, error: float) -> None:
+        if self.stopped:
+            return
         payload = {"timestamp": t, "phase": str(phase), "thrust": float(record.get("thrust")[0])}
         for name in VECTORS:
             v = record.get(name)
@@ -32,8 +41,12 @@ class LiveStream:
             payload["error"] = error
         try:
             self.sock.sendto(json.dumps(payload).encode(), self.address)
-        except OSError:
-            pass
+        except OSError as exc:
+            if exc.errno not in self.TRANSIENT:
+                self.stopped = True
+                if self.on_error is not None:
+                    self.on_error(f"--live-udp {self.address[0]}:{self.address[1]}: {exc.strerror or exc}; "
+                                  "the live stream stops, the flight goes on")
 
     def close(self) -> None:
         self.sock.close()

@@ -15,8 +15,8 @@ from companion.config import ConfigError, param
 class RigidBody:
     """Mass [kg], diagonal inertia [kg m^2] and gravity [m/s^2]."""
 
-    mass: float = param(1.0, 0.05, 100.0)
-    inertia: tuple[float, ...] = param((0.025, 0.025, 0.030), 1e-5, 100.0, length=3)
+    mass: float = param(1.0, 0.05, 100.0, required=True)
+    inertia: tuple[float, ...] = param((0.025, 0.025, 0.030), 1e-5, 100.0, length=3, required=True)
     gravity: float = param(9.81, 0.0, 30.0)
 
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
@@ -116,3 +117,64 @@ def test_dry_run_changes_nothing_on_the_vehicle_and_prints_the_values_in_effect(
             sent.append(m.get_type())
     assert "HEARTBEAT" in sent
     assert not {"COMMAND_LONG", "COMMAND_INT", "SET_ATTITUDE_TARGET", "PARAM_SET", "SET_MODE"} & set(sent)
+
+
+def test_a_gains_overlay_with_an_unknown_table_is_an_error(tmp_path):
+    from companion.controllers import make_controller
+    path = tmp_path / "gains.toml"
+    path.write_text("[cascde]\nxy_p = 100.0\n")
+    with pytest.raises(ConfigError, match=r"gains.toml: unknown table \[cascde\]"):
+        make_controller("cascade", path)
+    make_controller("msmc", REPO / "config" / "companion.toml")       # a companion file is a valid overlay
+
+
+def test_a_vehicle_file_must_give_its_body(tmp_path):
+    text = (REPO / "config" / "vehicles" / "default.toml").read_text()
+    start = text.index("[body]")
+    path = tmp_path / "vehicle.toml"
+    path.write_text(text[:start] + text[text.index("\n[", start + 1):])
+    with pytest.raises(ConfigError, match="body: required table is missing"):
+        load_vehicle(path)
+
+
+def test_an_unknown_top_level_key_names_the_file_once(tmp_path):
+    path = tmp_path / "companion.toml"
+    path.write_text("foo = 1\n" + (REPO / "config" / "companion.toml").read_text())
+    with pytest.raises(ConfigError) as err:
+        load_settings(path)
+    assert f"{path}: unknown key 'foo'" in str(err.value) and "::" not in str(err.value)
+
+
+def test_an_empty_log_dir_is_refused(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "companion.cli", "--connect", "udpin:127.0.0.1:0", "--dry-run",
+                           "--log-dir", ""], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--log-dir: expected a folder name" in proc.stderr, proc.stderr
+    assert not list(tmp_path.glob("*.tlog"))
+
+
+def test_a_live_stream_that_cannot_send_says_so_once_and_stops():
+    from companion.flightlog import ControlRecord
+    from companion.live import LiveStream
+    said = []
+    live = LiveStream(("255.255.255.255", 9), said.append)          # broadcast without SO_BROADCAST: EACCES
+    try:
+        for _ in range(3):
+            live.send(0.0, "mission", ControlRecord(), True, 0.0)
+    finally:
+        live.close()
+    assert len(said) == 1 and "--live-udp 255.255.255.255:9" in said[0] and live.stopped
+
+
+def test_log2csv_refuses_random_bytes(tmp_path):
+    log = tmp_path / "noise.tlog"
+    log.write_bytes(np.random.default_rng(7).integers(0, 256, 200_000, dtype=np.uint8).tobytes())
+    proc = subprocess.run([sys.executable, "-m", "companion.tools.log2csv", str(log), "--out", str(tmp_path / "csv")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "no MAVLink messages in it" in proc.stderr, proc.stdout + proc.stderr
+
+
+def test_a_plant_rate_that_is_no_multiple_of_the_controller_rate_is_refused(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "companion.tools.simulate", "--controller-rate", "250",
+                           "--plant-rate", "333", "--out", str(tmp_path), "--no-plots", "--duration", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "whole multiple of --controller-rate" in proc.stderr, proc.stderr

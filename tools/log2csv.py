@@ -137,7 +137,7 @@ def _main(argv) -> int:
     writable_dir(args.out, "--out")
     with contextlib.redirect_stdout(io.StringIO()):     # pymavlink prints a line per bad header
         counts = convert(args.log, args.out)
-    if sum(counts.values()) == 0:
+    if sum(n for name, n in counts.items() if not name.startswith("UNKNOWN_")) == 0:   # random bytes pass as unknown ids
         raise UsageError(f"{args.log}: no MAVLink messages in it; is it a .tlog?")
     print(f"{args.out}: control.csv {counts.pop('control.csv')} rows; "
           + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))

@@ -183,6 +183,10 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if args.plant_rate < args.controller_rate:
         p.error("--plant-rate must be in [controller rate, 100000] Hz")
+    steps = args.plant_rate / args.controller_rate
+    if abs(steps - round(steps)) > 1e-9 * steps:
+        p.error(f"--plant-rate must be a whole multiple of --controller-rate ({args.controller_rate:g} Hz), "
+                f"got {args.plant_rate:g} Hz")
     return args
 
 
