@@ -161,6 +161,10 @@ def load_settings(path: str | Path | None = None,
     overlay = table.pop("msmc", {})
     if not isinstance(overlay, dict):
         raise ConfigError(f"{path}: msmc: expected a table, got {overlay!r}")
+    baselines = sorted(set(table) & {"cascade", "geometric", "cascade_px4_defaults"})
+    if baselines:
+        raise ConfigError(f"{path}: [{baselines[0]}]: a companion file overlays only [msmc]; the baselines' "
+                          f"gains are {controller_path}'s")
     companion = config.from_table(CompanionConfig, table, f"{path}:")
     base = config.load(MsmcConfig, controller_path, "msmc")
     unknown = sorted(set(overlay) - {f.name for f in dataclasses.fields(MsmcConfig)})

@@ -178,3 +178,10 @@ def test_a_plant_rate_that_is_no_multiple_of_the_controller_rate_is_refused(tmp_
                            "--plant-rate", "333", "--out", str(tmp_path), "--no-plots", "--duration", "1"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "whole multiple of --controller-rate" in proc.stderr, proc.stderr
+
+
+def test_a_baseline_table_in_a_companion_file_says_where_its_gains_live(tmp_path):
+    path = tmp_path / "companion.toml"
+    path.write_text("[cascade]\nxy_p = 1.0\n" + (REPO / "config" / "companion.toml").read_text())
+    with pytest.raises(ConfigError, match=r"\[cascade\]: a companion file overlays only \[msmc\]"):
+        load_settings(path)

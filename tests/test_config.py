@@ -37,10 +37,13 @@ def test_bad_controller_files(tmp_path, body, fragment):
 
 
 @pytest.mark.parametrize("body, fragment", [
-    ("[body]\nmass = 0.0\n", "body.mass: must be in [0.05, 100]"),
-    ("[body]\ninertia = [0.1, 0.1]\n", "body.inertia: expected a list of 3 numbers"),
-    ("[body]\nmass = 3.0\n", "rotors.thrust_max: 4 rotors of 5 N cannot lift 3 kg"),
-    ("[rotors]\ntime_constant = 5\n", "rotors.time_constant: must be in [0, 1]"),
+    ("[body]\nmass = 0.0\ninertia = [0.03, 0.03, 0.04]\n", "body.mass: must be in [0.05, 100]"),
+    ("[body]\nmass = 1.0\ninertia = [0.1, 0.1]\n", "body.inertia: expected a list of 3 numbers"),
+    ("[body]\nmass = 3.0\ninertia = [0.03, 0.03, 0.04]\n", "rotors.thrust_max: 4 rotors of 5 N cannot lift 3 kg"),
+    ("[body]\nmass = 1.0\ninertia = [0.03, 0.03, 0.04]\n[rotors]\ntime_constant = 5\n",
+     "rotors.time_constant: must be in [0, 1]"),
+    ("[body]\ninertia = [0.03, 0.03, 0.04]\n", "body.mass: required key is missing"),
+    ("[rotors]\nthrust_max = 5.0\n", "body: required table is missing"),
 ])
 def test_bad_vehicle_files(tmp_path, body, fragment):
     path = tmp_path / "vehicle.toml"
