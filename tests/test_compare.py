@@ -1,5 +1,6 @@
 """tools/compare.py: one row per case, identical results on 1 and 2 workers, the link model, dask."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -146,6 +147,14 @@ def test_vehicle_and_overlay_files_of_the_mavlink_path_load_back(tmp_path):
                             flight_gains=False)
     _, gains = load_settings(path)
     assert gains.disturbance_estimation and gains.drag_estimation
+
+
+def test_a_flight_that_never_took_off_is_a_failed_row_of_the_report():
+    row = {**dataclasses.asdict(compare.Case("figure8", "msmc_dhat", "mavlink", group="gusty")),
+           **dict.fromkeys(compare.METRICS), "status": "failed",
+           "failure": "companion exit 1 before take-off: no fresh telemetry"}
+    text = compare.results_markdown([row], [], "t")
+    assert "| figure8 | msmc_dhat | mavlink | failed |" in text and "| figure8 | - |" in text
 
 
 def test_dask_local_cluster_gives_the_same_rows():

@@ -125,3 +125,18 @@ def test_companion_config_overlay_turns_d_hat_on_over_mavlink(tmp_path):
         errors[name] = float(np.sqrt(np.mean(c["err_norm"][hover] ** 2)))
     assert errors["paper"] > 0.1
     assert errors["dhat"] < 0.1 * errors["paper"]
+
+
+def test_flight_variants_set_msmc_keys_of_the_companion_file(tmp_path):
+    sys.path.insert(0, str(ROOT / "tools"))
+    from flight_variants import variant_config
+
+    from companion.settings import load_settings
+
+    base = tmp_path / "base.toml"
+    base.write_text((ROOT / "config" / "companion.toml").read_text().split("\n[msmc]\n")[0]
+                    + "\n[msmc]\nk3 = 16.0\ndrag_estimation = true\n")
+    path = variant_config(tmp_path / "v.toml", "drag_estimation = false\ndisturbance_estimation = true\n", base)
+    _, gains = load_settings(path)
+    assert gains.k3 == 16.0 and not gains.drag_estimation and gains.disturbance_estimation
+    assert path.read_text().count("drag_estimation") == 1

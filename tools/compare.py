@@ -213,11 +213,19 @@ def _finite_or_none(value):
     return value
 
 
+METRICS = ("settle_time_s", "rms_pos_err_m", "max_pos_err_m", "max_att_err_deg", "thrust_sat_fraction",
+           "torque_sat_fraction", "torque_rate_rms", "m_hat_final")
+
+
 def run_case(case: Case) -> dict:
     """Fly one case; a dict of the case, the figures and a down-sampled error trace."""
-    row = dataclasses.asdict(case)
+    row = {**dataclasses.asdict(case), **dict.fromkeys(METRICS)}
     if case.path == "mavlink":
-        return run_mavlink_case(case, row)
+        try:
+            return run_mavlink_case(case, row)
+        except (OSError, RuntimeError, ValueError, IndexError, KeyError) as exc:   # one flight, not the whole run
+            row.update(status="failed", failure=f"MAVLink run: {type(exc).__name__}: {exc}"[:160])
+            return row
     mission, controller, plant, rate = build_case(case)
     with np.errstate(all="ignore"):
         rec = fly(mission, controller, plant, controller_rate=rate)
@@ -277,6 +285,10 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     mission = load_mission(case.mission)
     phases = ("takeoff", "mission", "landing") if mission.ends_on_ground() else ("takeoff", "mission")
     flying = np.isin(c["phase_name"], phases) & np.isfinite(c["t_mission"])   # not the appended landing
+    if not flying.any():
+        last = (flight.stdout.strip().splitlines() or flight.stderr.strip().splitlines() or ["no output"])[-1]
+        row.update(status="failed", failure=f"companion exit {flight.returncode} before take-off: {last.strip()[:120]}")
+        return row
     t, err = c["t_mission"][flying], c["err_norm"][flying]
     outside = np.nonzero(err > 0.05)[0]
     if not outside.size:
