@@ -45,10 +45,14 @@ def model_mass(controller: Controller) -> float:
 
 
 def companion_controller(name: str, gains: MsmcConfig) -> Controller:
-    """The companion's controller ``name``: the MSMC with ``gains``, or a baseline whose model mass,
-    inertia and thrust limit are the MSMC's initial values."""
+    """The companion's controller ``name``: the MSMC with ``gains``, a baseline whose model mass,
+    inertia and thrust limit are the MSMC's initial values, or ``px4_position`` (no law of ours:
+    PX4's own position control flies the reference, companion/px4_position.py)."""
     if name == "msmc":
         return MsmcController(gains)
+    if name == "px4_position":
+        from companion.px4_position import Px4PositionControl
+        return Px4PositionControl(gains.mass_initial)
     return make_controller(name, mass=gains.mass_initial, inertia=gains.inertia_initial,
                            thrust_max=gains.thrust_max)
 

@@ -24,6 +24,7 @@ mavlink = mavutil.mavlink
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 MAV_COMP_ID_AUTOPILOT1 = 1
 ATTITUDE_IGNORE = 128
+POSITION_TARGET_USE_ALL = 0      # type_mask: position, velocity, acceleration, yaw and yaw rate all used
 IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
 
 TlogHook = Callable[[int, bytes], None]
@@ -33,11 +34,34 @@ class LinkError(RuntimeError):
     """The connection string cannot be opened."""
 
 
+NETWORK_PREFIXES = ("udp:", "udpin:", "udpout:", "udpbcast:", "tcp:", "tcpin:")
+
+
+def _check_device(url: str) -> None:
+    """A connection string that is not a network address must name a serial device (a terminal):
+    pymavlink would open any other file as a log to replay."""
+    if url.startswith(NETWORK_PREFIXES):
+        return
+    try:
+        fd = os.open(url, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except (OSError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise LinkError(f"cannot open {url[:80]!r}: {reason} (expected udpin:HOST:PORT, udpout:, "
+                        f"tcp: or a serial device)") from None
+    try:
+        if not os.isatty(fd):
+            raise LinkError(f"cannot open {url[:80]!r}: not a serial device (expected udpin:HOST:PORT, "
+                            f"udpout:, tcp: or a serial device)")
+    finally:
+        os.close(fd)
+
+
 class MavLink:
     """A MAVLink 2 connection with a tlog hook and counters of dropped packets."""
 
     def __init__(self, url: str, source_system: int = 1, source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
                  baud: int = 57600, tlog: TlogHook | None = None):
+        _check_device(url)
         try:
             self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=source_system,
                                                    source_component=source_component, robust_parsing=True,
@@ -148,6 +172,21 @@ class MavLink:
                                           yaw_rate, thrust)
         return True
 
+    def send_position_target(self, time_boot_ms: int, position, velocity, acceleration, yaw: float,
+                             yaw_rate: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED, LOCAL_NED, type_mask 0: position [m], velocity [m/s] and
+        acceleration [m/s^2] in NED, yaw [rad] and yaw rate [rad/s]; PX4's own position control flies it.
+
+        A target with a non-finite value is never sent: returns False.
+        """
+        values = (*position, *velocity, *acceleration, yaw, yaw_rate)
+        if not all(math.isfinite(float(v)) for v in values):
+            return False
+        self.mav.set_position_target_local_ned_send(
+            time_boot_ms & 0xFFFFFFFF, self.target_system, self.target_component, mavlink.MAV_FRAME_LOCAL_NED,
+            POSITION_TARGET_USE_ALL, *(float(v) for v in values))
+        return True
+
     def send_command_long(self, command: int, params: tuple, confirmation: int = 0) -> None:
         """COMMAND_LONG to the autopilot; ``params`` are up to seven floats."""
         p = tuple(float(v) for v in params) + (0.0,) * (7 - len(params))
@@ -159,6 +198,24 @@ class MavLink:
     def send_timesync(self, tc1: int, ts1: int) -> None:
         """TIMESYNC: a request (tc1 = 0, ts1 = our ns) or a reply (tc1 = our ns, ts1 echoed)."""
         self.mav.timesync_send(tc1, ts1)
+
+    def send_odometry(self, time_usec: int, frame_id: int, child_frame_id: int, x: float, y: float, z: float,
+                      q, vx: float, vy: float, vz: float, rollspeed: float, pitchspeed: float, yawspeed: float,
+                      pose_covariance, velocity_covariance, reset_counter: int, estimator_type: int,
+                      quality: int) -> None:
+        """ODOMETRY (331) with the fields of ``companion.mocap.odometry_fields``."""
+        self.mav.odometry_send(time_usec, frame_id, child_frame_id, x, y, z, q, vx, vy, vz, rollspeed, pitchspeed,
+                               yawspeed, pose_covariance, velocity_covariance, reset_counter, estimator_type,
+                               quality)
+
+    def send_param_set(self, name: str, raw_value: float, param_type: int) -> None:
+        """PARAM_SET to the autopilot; ``raw_value`` is already in the wire encoding (see px4_params)."""
+        self.mav.param_set_send(self.target_system, self.target_component, name.encode()[:16], raw_value,
+                                param_type)
+
+    def send_param_request_read(self, name: str) -> None:
+        """PARAM_REQUEST_READ by name (index -1)."""
+        self.mav.param_request_read_send(self.target_system, self.target_component, name.encode()[:16], -1)
 
     # -- log-only messages (written to the tlog, never transmitted) --------------------------
     def _log(self, msg) -> None:

@@ -10,9 +10,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tools"))
-
-import compare  # noqa: E402
+from companion.tools import compare  # noqa: E402
 
 QUICK = ["--quick", "--missions", "paper_takeoff_hover_land,paper_stabilize", "--controllers", "msmc,cascade,geometric",
          "--no-plots"]
@@ -140,7 +138,7 @@ def test_vehicle_and_overlay_files_of_the_mavlink_path_load_back(tmp_path):
     vehicle = compare.case_vehicle(case)
     (tmp_path / "v.toml").write_text(compare.vehicle_toml(vehicle))
     assert load_vehicle(tmp_path / "v.toml") == vehicle
-    from fly_mock import companion_config
+    from companion.tools.fly_mock import companion_config
 
     fields = compare.VARIANTS["msmc_dhat_drag"][2]
     path = companion_config(tmp_path / "c.toml", "".join(f"{k} = {compare.toml_value(v)}\n" for k, v in fields.items()),

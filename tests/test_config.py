@@ -9,8 +9,11 @@ from sitl_mock.vehicle import load_vehicle
 
 def test_shipped_files_load():
     assert isinstance(load_msmc_config(), MsmcConfig)
-    assert load_vehicle("default").mass == 1.0
-    assert load_vehicle("sih").rotors.time_constant == pytest.approx(0.05)
+    default, paper = load_vehicle("default"), load_vehicle("paper")
+    assert default.mass == paper.mass == 1.0
+    assert default.rotors.time_constant == pytest.approx(0.05) and paper.rotors.time_constant == 0.0
+    assert default.aero.linear_drag == pytest.approx(1.0) and not paper.estimate.position_error[0]
+    assert load_vehicle("sih") == default              # the old name of the SIH preset
 
 
 @pytest.mark.parametrize("body, fragment", [
@@ -50,3 +53,16 @@ def test_bad_vehicle_files(tmp_path, body, fragment):
 def test_missing_file_is_one_line():
     with pytest.raises(ConfigError, match="no such file"):
         load_vehicle("/nonexistent/vehicle.toml")
+
+
+def test_mocap_companion_config_differs_only_in_gains_and_velocity_filter():
+    """config/companion_mocap.toml is config/companion.toml for a mocap-grade estimate: the same
+    vehicle, limits, geofence, link and flight sequence; only [msmc] and the velocity filter differ."""
+    import tomllib
+    from companion.config import CONFIG_DIR
+    gps = tomllib.loads((CONFIG_DIR / "companion.toml").read_text())
+    mocap = tomllib.loads((CONFIG_DIR / "companion_mocap.toml").read_text())
+    for table in (gps, mocap):
+        table.pop("msmc")
+        table["telemetry"].pop("velocity_from_position_s")
+    assert gps == mocap

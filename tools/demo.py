@@ -17,17 +17,29 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tools"))
+from companion.console import Parser, run, writable_dir
+from companion.mission import load_mission
+
+PROG = "companion-demo"
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--out", default="demo_output", help="output folder (default demo_output)")
     p.add_argument("--mission", default="paper_takeoff_hover_land", help="mission name or file")
     p.add_argument("--lockstep", action="store_true", help="run the simulator in lockstep instead of real time")
-    args = p.parse_args(argv)
-    out = Path(args.out)
-    (out / "logs").mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def main(argv=None) -> int:
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    out = writable_dir(args.out, "--out")
+    writable_dir(out / "logs", "--out")
+    load_mission(args.mission)                 # a bad mission: one line, before the simulator starts
     mock_args = ["--lockstep"] if args.lockstep else []
     with (out / "sitl_mock.log").open("w") as mock_log:
         mock = subprocess.Popen([sys.executable, "-m", "sitl_mock", *mock_args], cwd=ROOT,
@@ -51,8 +63,8 @@ def main(argv=None) -> int:
     if not logs:
         print("demo: the companion left no log", file=sys.stderr)
         return 1
-    from log2csv import convert
-    from plot_flight import plot
+    from companion.tools.log2csv import convert
+    from companion.tools.plot_flight import plot
     counts = convert(logs[-1], out / "csv")
     figures = plot(logs[-1], out / "plots")
     print(f"demo: companion exit code {code}; log {logs[-1]}")

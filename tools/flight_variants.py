@@ -6,8 +6,9 @@
     python tools/flight_variants.py --peer px4 --missions paper_takeoff_hover_land,circle --repeat 2 ...
 
 Each variant is config/companion.toml (or --config) with the given [msmc] lines set, replacing
-the file's own keys. The mock flies in lockstep (``--vehicle``, default sih: drag, motor lag,
-noise); real PX4 flies in real time on a fresh instance (tools/px4_sitl.py). Reported per
+the file's own keys (``fly_mock.companion_config``). The mock flies in lockstep (``--vehicle``,
+default: PX4's SIH quad with drag, motor lag and noise); real PX4 flies in real time on a fresh
+instance (``px4_flight.fly_px4``). Reported per
 flight, over the mission phase: the companion's estimate against the reference (RMS, max), the
 body-rate RMS by the estimate (roll, pitch) and d_hat, kv_hat at the end. One JSON line per
 flight, then a table.
@@ -15,42 +16,24 @@ flight, then a table.
 
 from __future__ import annotations
 
-import argparse
 import json
-import re
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tools"))
+from companion.console import Parser, UsageError, number, run
+from companion.tools.fly_mock import Flight, companion_config, fly
+from sitl_mock.cli import turbulence_intensity, wind_force
 
-from fly_mock import Flight, fly  # noqa: E402
-from sitl_mock.cli import turbulence_intensity, wind_force  # noqa: E402
-
-
-def variant_config(path: Path, lines: str, base: Path | None = None) -> Path:
-    """``base`` (config/companion.toml) with the [msmc] keys of ``lines`` set, replacing the file's own."""
-    text = (base or ROOT / "config" / "companion.toml").read_text()
-    header = "\n[msmc]\n"
-    head, msmc = (text.split(header, 1) if header in text else (text, ""))
-    for line in (ln.strip() for ln in lines.splitlines() if ln.strip()):
-        key = line.split("=", 1)[0].strip()
-        pattern = rf"^{re.escape(key)}\s*=.*$"
-        msmc = re.sub(pattern, line, msmc, flags=re.M) if re.search(pattern, msmc, re.M) else msmc + line + "\n"
-    path.write_text(head + header + msmc)
-    return path
+PROG = "flight_variants"
 
 
 def flight_figures(flight: Flight, out: Path) -> dict:
     """Mission-phase figures of one flight's log."""
     c = flight.load_control(out)
-    m = (c["phase_name"] == "mission") & np.isfinite(c["err_norm"])
+    m = (c["phase_name"] == "mission") & np.isfinite(c["err_norm"]) if c else np.zeros(0, bool)
     if not m.any():
         return {"status": f"companion exit {flight.returncode}, no mission phase"}
     err = c["err_norm"][m]
@@ -68,34 +51,27 @@ def fly_mock_variant(mission: str, config: Path, args, work: Path) -> Flight:
 
 
 def fly_px4_variant(mission: str, config: Path, args, work: Path) -> Flight:
-    from px4_sitl import start_px4
+    """One flight on a fresh real PX4 (tools/px4_flight.py), as a Flight of the log."""
+    from companion.tools.px4_flight import FlightSpec, fly_px4
 
-    px4 = start_px4()
-    try:
-        time.sleep(3.0)                      # PX4 refuses to arm for about 3 s after boot
-        proc = subprocess.run([sys.executable, "-m", "companion.cli", "--connect",
-                               f"udpout:127.0.0.1:{px4.ports['onboard_local']}", "--yes", "--mission", mission,
-                               "--config", str(config), "--log-dir", str(work / "logs")],
-                              capture_output=True, text=True, timeout=600, cwd=ROOT)
-    finally:
-        px4.stop()
-    logs = sorted((work / "logs").glob("*.tlog"))
-    return Flight(proc.returncode, proc.stdout, proc.stderr, "", logs[-1] if logs else None, 0.0)
+    f = fly_px4(FlightSpec(mission, companion_args=("--config", str(config))), log_dir=work / "logs")
+    return Flight(f.returncode if f.returncode is not None else -1, f.stdout, f.stderr + f.error, f.px4_log,
+                  f.log_path, f.wall_time)
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--peer", choices=("mock", "px4"), default="mock")
     p.add_argument("--missions", default="circle", help="comma-separated mission names")
     p.add_argument("--variant", action="append", default=[], metavar="NAME=LINES",
                    help="a variant: [msmc] lines separated by ';' (repeatable; default: the file as it is)")
     p.add_argument("--config", type=Path, default=None, help="companion file to start from (config/companion.toml)")
-    p.add_argument("--repeat", type=int, default=1, help="flights per mission and variant")
-    p.add_argument("--vehicle", default="sih", help="mock vehicle (default sih)")
+    p.add_argument("--repeat", type=number(1, 100, int), default=1, help="flights per mission and variant")
+    p.add_argument("--vehicle", default="default", help="mock vehicle (default: PX4's SIH quad with drag, lag, noise)")
     p.add_argument("--disturbance", default="none", help="mock disturbance model (default none)")
     p.add_argument("--wind", type=wind_force, default=(0.0, 0.0, 0.0), metavar="FX,FY,FZ", help="mock wind force, N")
     p.add_argument("--turbulence", type=turbulence_intensity, default=0.0, metavar="SIGMA", help="mock turbulence, N")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=number(0, 2 ** 31 - 1, int), default=1)
     args = p.parse_args(argv)
     variants = {}
     for text in args.variant or ["flight="]:
@@ -104,19 +80,29 @@ def parse_args(argv):
             p.error(f"--variant: expected NAME=LINES, got {text!r}")
         variants[name] = lines.replace(";", "\n")
     args.variants = variants
-    if args.repeat < 1:
-        p.error("--repeat must be at least 1")
+    from companion.mission import load_mission
+    args.missions = [m for m in args.missions.split(",") if m]
+    if not args.missions:
+        p.error("--missions: expected at least one mission name")
+    for name in args.missions:
+        load_mission(name)                   # a bad name: one line, before any flight
+    if args.config is not None and not args.config.is_file():
+        raise UsageError(f"--config: no such file {str(args.config)!r}")
     return args
 
 
 def main(argv=None) -> int:
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
     args = parse_args(argv)
     rows = []
-    for mission in (m for m in args.missions.split(",") if m):
+    for mission in args.missions:
         for k in range(args.repeat):
             for name, lines in args.variants.items():
                 work = Path(tempfile.mkdtemp(prefix="flight_variants_"))
-                config = variant_config(work / "companion.toml", lines, args.config)
+                config = companion_config(work / "companion.toml", lines, args.config)
                 flight = (fly_px4_variant if args.peer == "px4" else fly_mock_variant)(mission, config, args, work)
                 row = {"mission": mission, "variant": name, "run": k + 1,
                        **(flight_figures(flight, work / "csv") if flight.log_path else

@@ -24,39 +24,47 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tools"))
-sys.path.insert(0, str(REPO))
+from companion.config import CONFIG_DIR
+from companion.console import Parser, UsageError, number, run
 
 
 def companion_config(path: Path, msmc: str = "", base: Path | None = None, flight_gains: bool = True) -> Path:
-    """Write ``base`` (default config/companion.toml) to ``path`` with ``msmc`` (TOML lines) added to its [msmc].
+    """Write ``base`` (default config/companion.toml) to ``path`` with ``msmc`` (TOML lines) set in its [msmc].
 
-    ``flight_gains=False`` drops the base's own [msmc] overrides (the last table of the file),
-    so that the MSMC flies the paper's gains of config/controller.toml.
+    A key of ``msmc`` that the base's [msmc] (the last table of the file) already sets replaces
+    that line; the others are added. ``flight_gains=False`` drops the base's own [msmc] keys, so
+    that the MSMC flies the paper's gains of config/controller.toml.
     """
-    text = (base or REPO / "config" / "companion.toml").read_text()
+    text = (base or CONFIG_DIR / "companion.toml").read_text()
     header = "\n[msmc]\n"
-    if not flight_gains and header in text:
-        text = text[:text.index(header) + len(header)]
-    if msmc:
-        text = text.replace(header, header + msmc.rstrip("\n") + "\n", 1) if header in text else text + header + msmc
-    path.write_text(text)
+    head, table = text.split(header, 1) if header in text else (text, "")
+    if not flight_gains:
+        table = ""
+    for line in (ln.strip() for ln in msmc.splitlines() if ln.strip()):
+        key = re.escape(line.split("=", 1)[0].strip())
+        own = re.compile(rf"^{key}\s*=.*$", re.M)
+        table = own.sub(lambda _: line, table, count=1) if own.search(table) else table.rstrip("\n") + "\n" + line + "\n"
+    path.write_text(head + header + table.lstrip("\n") if (table or header in text) else head)
     return path
 
 
+PROG = "companion-fly-mock"
 DISCARD_PORT = 9      # where a mock link sends until a client has spoken to it (nothing listens there)
 
 
-def start_mock_process(args, stdout, onboard_remote: int = DISCARD_PORT, timeout: float = 60.0):
-    """``python -m sitl_mock`` on free local ports it binds itself: (process, {"gcs": port, "onboard": port}).
+def start_mock_process(args, stdout, onboard_remote: int = DISCARD_PORT, display_remote: int = DISCARD_PORT,
+                       timeout: float = 60.0):
+    """``python -m sitl_mock`` on free local ports it binds itself: (process, {"gcs", "onboard", "display": port}).
 
     No port is picked before the process binds it, so no other process can take it in between.
-    Clients send first (udpout to these ports); the mock then answers them (PX4's latching).
+    Clients send first (udpout to these ports); the mock then answers them (PX4's latching). SIH's
+    truth goes to ``display_remote`` (a port the caller has bound already, e.g. a TruthRecorder's).
     """
     port_file = Path(tempfile.mkstemp(prefix="sitl_mock_ports_", suffix=".json")[1])
     port_file.unlink()
     proc = subprocess.Popen([sys.executable, "-m", "sitl_mock", "--gcs-port", "0", "--onboard-port", "0",
-                             "--gcs-remote-port", str(DISCARD_PORT), "--onboard-remote-port", str(onboard_remote),
+                             "--display-port", "0", "--gcs-remote-port", str(DISCARD_PORT),
+                             "--onboard-remote-port", str(onboard_remote), "--display-remote-port", str(display_remote),
                              "--port-file", str(port_file), *args],
                             cwd=REPO, stdout=stdout, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     deadline = time.monotonic() + timeout
@@ -95,7 +103,7 @@ class Flight:
     def load_control(self, out_dir: Path) -> dict:
         """control.csv of the flight's log as arrays by column (phase_name as strings)."""
         import csv
-        from log2csv import convert
+        from companion.tools.log2csv import convert
         convert(self.log_path, out_dir)
         rows = list(csv.DictReader((out_dir / "control.csv").open()))
         cols = {}
@@ -109,10 +117,16 @@ class Flight:
         self.control = cols
         return cols
 
-    def error_after(self, t_from: float, phases=("takeoff", "mission", "landing")) -> tuple[float, float]:
-        """(RMS, max) of the position error norm for mission time >= t_from in ``phases``."""
+    def error_after(self, t_from: float, phases=("takeoff", "mission", "landing"),
+                    crawl_height: float = 1.0) -> tuple[float, float]:
+        """(RMS, max) of the position error norm for mission time >= t_from in ``phases``, without the
+        final crawl (reference within ``crawl_height`` of the ground, [flight] land_crawl_height): that
+        crawl looks for the ground through the estimate, and its reference goes below it on purpose."""
         c = self.control
-        mask = (c["t_mission"] >= t_from) & np.isin(c["phase_name"], phases)
+        start = np.nonzero(np.isfinite(c["t_mission"]))[0]
+        ground_z = c["pos_d_z"][start[0]] if start.size else np.nan
+        crawl = (c["phase_name"] == "landing") & (c["pos_d_z"] > ground_z - crawl_height - 1e-6)
+        mask = (c["t_mission"] >= t_from) & np.isin(c["phase_name"], phases) & ~crawl
         e = c["err_norm"][mask]
         return float(np.sqrt(np.mean(e * e))), float(np.max(e))
 
@@ -177,18 +191,39 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     return Flight(comp.returncode, "".join(head) + out, err, mock_output, logs[-1] if logs else None, wall)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--mission", default="paper_takeoff_hover_land")
-    p.add_argument("--mock-args", default="--lockstep")
-    p.add_argument("--companion-args", default="")
-    p.add_argument("--from", dest="t_from", type=float, default=6.0, help="error window start, mission s")
+    p.add_argument("--mock-args", default="--lockstep", help="sitl-mock options, one string")
+    p.add_argument("--companion-args", default="", help="companion options, one string")
+    p.add_argument("--from", dest="t_from", type=number(0.0, 1e5, float, "s"), default=6.0,
+                   help="error window start, mission s")
     p.add_argument("--out", default=None)
     p.add_argument("--connect", default="udpin", choices=("udpin", "udpout"))
-    args = p.parse_args(argv)
-    f = fly(args.mission, shlex.split(args.mock_args), shlex.split(args.companion_args), connect=args.connect)
+    return p
+
+
+def main(argv=None) -> int:
+    return run(PROG, _main, argv)
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        mock_args, companion_args = shlex.split(args.mock_args), shlex.split(args.companion_args)
+    except ValueError as exc:
+        raise UsageError(f"--mock-args/--companion-args: {exc}") from None
+    from companion import cli
+    from companion.mission import load_mission
+    from sitl_mock.cli import build_parser as mock_parser
+    load_mission(args.mission)                 # bad input: one line here, before any process starts
+    mock_parser().parse_args(mock_args)
+    cli.build_parser().parse_args(["--connect", "udpin:127.0.0.1:0", *companion_args])
+    f = fly(args.mission, mock_args, companion_args, connect=args.connect)
     print(f.stdout[-3000:], f.stderr[-2000:])
     print(f"exit {f.returncode}, wall {f.wall_time:.1f} s, log {f.log_path}")
+    if f.returncode != 0:
+        return 1
     if f.log_path is not None:
         c = f.load_control(Path(args.out or tempfile.mkdtemp(prefix="csv_")))
         if not c or not np.any(c["t_mission"] >= args.t_from):
