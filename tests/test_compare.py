@@ -91,7 +91,7 @@ def test_with_d_hat_the_msmc_holds_the_cascades_wind_up_to_the_tilt_limit():
     with d_hat the MSMC fails no earlier than the cascade and holds 8 N. With the circle's centripetal force
     m v^2/r = 0.79 N the tilt limit m g tan(45 deg) = 9.81 N leaves 9.02 N for the wind: 9 N is at the limit,
     and 10 N, beyond even the hover's 9.81 N, no controller with that tilt limit can hold."""
-    vehicle = compare.load_vehicle("default")
+    vehicle = compare.load_vehicle(compare.VEHICLE)
     mission = compare.load_mission("circle")
     circle = next(s for s in mission.trajectory.segments if getattr(s, "shape", "") == "circle")
     radius = circle.size[0]
@@ -128,6 +128,39 @@ def test_on_the_paper_missions_d_hat_costs_at_most_ten_percent(mission):
     rms = {c: compare.run_case(compare.Case(mission, c))["rms_pos_err_m"] for c in ("msmc", "msmc_dhat", "msmc_dhat_drag")}
     assert rms["msmc_dhat"] <= 1.1 * rms["msmc"]
     assert rms["msmc_dhat_drag"] <= 1.1 * rms["msmc"]
+
+
+def test_after_a_step_in_wind_d_hat_is_within_ten_percent_in_the_time_derived_from_gamma_d():
+    """The bench's goal-4 figure: a 1 N step (within the tilt limit) settles by max(t_in, t_out) of the linearised
+    error dynamics with the config's gamma_d (docs/derivation.md allows 15 % over); the paper's law has no d_hat."""
+    row = compare.wind_step_row("msmc_dhat", 1.0)
+    bound = max(row["t_in_s"], row["t_out_s"])
+    assert 0.5 < bound < 5.0 and row["gamma_d"] > 0.0
+    assert row["t10_s"] is not None and 0.2 * bound < row["t10_s"] <= 1.15 * bound
+    assert row["max_tilt_deg"] < 44.0                 # inside the tilt limit: the regime the bound is for
+    with pytest.raises(ValueError):
+        compare.wind_step_row("msmc", 1.0)
+
+
+def test_paths_option_picks_the_paths_flown_and_refuses_unknown_ones(tmp_path, capsys):
+    args = compare.parse_args(["--out", str(tmp_path), "--paths", "mavlink", "--sweep", "--wind"])
+    assert args.paths == ["mavlink"]
+    assert compare.parse_args(["--out", str(tmp_path), "--quick", "--paths", "mavlink"]).paths == ["inprocess"]
+    with pytest.raises(SystemExit) as exc:
+        compare.parse_args(["--out", str(tmp_path), "--paths", "inprocess,px4"])
+    assert exc.value.code == 2 and "--paths" in capsys.readouterr().err
+
+
+def test_the_mavlink_figures_leave_out_the_final_crawl_to_the_ground():
+    """The crawl's reference goes below the estimated ground on purpose (docs/companion.md): not tracking."""
+    from companion.tools.fly_mock import Flight
+
+    flight = Flight(0, "", "", "", None, 0.0)
+    flight.control = {"t_mission": np.array([np.nan, 0.0, 1.0, 2.0, 3.0, 4.0]),
+                      "phase_name": np.array(["idle", "takeoff", "mission", "landing", "landing", "landing"]),
+                      "pos_d_z": np.array([0.0, 0.0, -5.0, -3.0, -0.5, 0.2])}
+    assert flight.tracking_mask().tolist() == [False, True, True, True, False, False]
+    assert flight.tracking_mask(("takeoff", "mission")).tolist() == [False, True, True, False, False, False]
 
 
 def test_vehicle_and_overlay_files_of_the_mavlink_path_load_back(tmp_path):

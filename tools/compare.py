@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Controller bench: every controller on every mission, in-process and over a link, plus robustness sweeps.
 
-    python tools/compare.py [--quick] [--sweep] [--wind] [--workers N] [--dask ADDRESS] --out DIR
+    python tools/compare.py [--quick] [--sweep] [--wind] [--wind-step] [--workers N] [--dask ADDRESS] --out DIR
 
 Every case flies the paper's ideal vehicle (``config/vehicles/paper.toml``; the MAVLink path gives
 it to the mock as ``--vehicle paper``) with the paper's disturbance and, unless a sweep
@@ -286,9 +286,12 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
             row.update(status="failed", failure=f"companion exit {flight.returncode}, no log")
             return row
         c = flight.load_control(tmp / "csv")
+        if not c:
+            row.update(status="failed", failure=f"companion exit {flight.returncode}, no control records")
+            return row
     mission = load_mission(case.mission)
     phases = ("takeoff", "mission", "landing") if mission.ends_on_ground() else ("takeoff", "mission")
-    flying = np.isin(c["phase_name"], phases) & np.isfinite(c["t_mission"])   # not the appended landing
+    flying = flight.tracking_mask(phases)      # not the appended landing, nor the final crawl to the ground
     if not flying.any():
         last = (flight.stdout.strip().splitlines() or flight.stderr.strip().splitlines() or ["no output"])[-1]
         row.update(status="failed", failure=f"companion exit {flight.returncode} before take-off: {last.strip()[:120]}")
@@ -395,6 +398,62 @@ def sweep_cases(mission: str, controllers, seed: int, outdoor: bool = False) -> 
     return cases
 
 
+WIND_STEPS_N = (0.03, 1.0, 3.0, 6.0)   # a step small against m c eta1 (0.5 N), two within the tilt limit, one near it
+WIND_STEP_HOLD_S = 12.0
+
+
+def wind_step_row(controller: str, wind_n: float, model_error: float = 0.0) -> dict:
+    """From rest in hover at 5 m, a wind force of ``wind_n`` N towards north from t = 0 (in-process, the paper's
+    vehicle, no other disturbance): t_10, the time from which |d_hat - d1| <= 0.1 |d1| for good, against
+    the derived t_in / t_out (``msmc.disturbance_settling_time``, inside / outside the boundary layer)."""
+    from companion.mission import Mission
+    from companion.msmc import disturbance_settling_time
+    from companion.trajectory import Hold, Trajectory
+
+    vehicle = load_vehicle(VEHICLE)
+    name, table, fields = VARIANTS[controller]
+    ctrl = make_controller(name, mass=vehicle.mass * (1.0 + model_error),
+                           inertia=vehicle.inertia * (1.0 + model_error), vehicle=vehicle, table=table, **fields)
+    if not getattr(getattr(ctrl, "config", None), "disturbance_estimation", False):
+        raise ValueError(f"{controller} has no disturbance estimate")
+    hold = np.array([0.0, 0.0, -5.0])
+    mission = Mission("hover", hold, 0.0, Trajectory([Hold(hold, WIND_STEP_HOLD_S, yaw=0.0)]))
+    wind = np.array([wind_n, 0.0, 0.0])
+    with np.errstate(all="ignore"):
+        rec = fly(mission, ctrl, Plant(vehicle, Disturbance("none", wind=tuple(wind))),
+                  controller_rate=IN_PROCESS_RATE_HZ)
+    err = np.linalg.norm(rec.signals["d_hat"] - wind, axis=1) / wind_n
+    outside = np.nonzero(err > 0.1)[0]
+    f = rec.signals["thrust_vector"]
+    cfg = ctrl.config
+    return {"controller": controller, "wind_n": wind_n, "model_error": model_error,
+            "t10_s": float(rec.t[outside[-1] + 1]) if outside.size and outside[-1] + 1 < len(rec.t)
+            else (0.0 if not outside.size else None),
+            "t_in_s": disturbance_settling_time(cfg, vehicle.mass),
+            "t_out_s": disturbance_settling_time(cfg, vehicle.mass, inside_boundary_layer=False),
+            "overshoot": float(rec.signals["d_hat"][:, 0].max() / wind_n - 1.0),
+            "max_tilt_deg": float(np.degrees(np.arctan2(np.hypot(f[:, 0], f[:, 1]), f[:, 2])).max()),
+            "max_pos_err_m": float(rec.position_error.max()),
+            "gamma_d": float(cfg.gamma_disturbance[0]), "delta": float(cfg.delta)}
+
+
+def wind_step_markdown(rows: list[dict]) -> list[str]:
+    lines = ["", "## d_hat after a step in wind (in-process, hover at 5 m, from rest)", "",
+             "t_10: time from which |d_hat - d1| <= 10 % of the step, for good. Derived: t_in / t_out, the "
+             "linearised error dynamics inside / outside the robust term's boundary layer "
+             "(docs/derivation.md, \"Convergence of d_hat\").", "",
+             "| controller | model error [%] | step [N] | t_10 measured [s] | t_in / t_out derived [s] "
+             "| measured / max(t_in, t_out) | d_hat overshoot [%] | max tilt [deg] | max pos err [cm] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        bound = max(r["t_in_s"], r["t_out_s"])
+        ratio = "-" if r["t10_s"] is None else f"{r['t10_s'] / bound:.2f}"
+        lines.append(f"| {r['controller']} | {r['model_error'] * 100:+.0f} | {r['wind_n']:g} | {_fmt(r['t10_s'])} "
+                     f"| {r['t_in_s']:.2f} / {r['t_out_s']:.2f} | {ratio} | {max(r['overshoot'], 0.0) * 100:.0f} "
+                     f"| {r['max_tilt_deg']:.1f} | {r['max_pos_err_m'] * 100:.1f} |")
+    return lines
+
+
 def run_all(cases: list[Case], workers: int, dask_address: str | None = None) -> list[dict]:
     """Results in the order of ``cases``, from worker processes or a dask.distributed cluster."""
     if dask_address:
@@ -477,7 +536,8 @@ def _side_by_side(rows: list[dict]) -> list[str]:
 
 def results_markdown(rows: list[dict], sweep_rows: list[dict], title: str) -> str:
     lines = [f"# {title}", "",
-             "Default vehicle (1 kg, SIH quad), every controller's model mass and inertia 0.8 x truth. "
+             "The paper's ideal vehicle (1 kg, SIH quad's body and rotors, no drag, lag or noise), every controller's "
+             "model mass and inertia 0.8 x truth. "
              "Errors from the settle time (paper_stabilize) or from 5 s (others). "
              "Settle: last entry into the 5 cm band. Torque rate: RMS of d(tau)/dt, N m/s (chattering). "
              "Failure: max error > 0.5 m, a flip (tilt > 90 deg) or divergence (error > 10 m)."]
@@ -596,9 +656,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quick", action="store_true", help="in-process path only")
+    p.add_argument("--paths", default=",".join(PATHS),
+                   help=f"comma-separated, of {', '.join(PATHS)}: the paths flown (sweeps too; --quick: inprocess)")
     p.add_argument("--sweep", action="store_true", help="also run the robustness sweeps")
     p.add_argument("--wind", action="store_true",
                    help="also the gusty-day and SIH-drag cases (and, with --sweep, the MAVLink wind and turbulence sweeps)")
+    p.add_argument("--wind-step", action="store_true",
+                   help="also d_hat's convergence after a step in wind, measured against the derived time")
     p.add_argument("--sweep-mission", default="circle", help="mission of the sweeps (default circle)")
     p.add_argument("--missions", default=",".join(MISSIONS), help="comma-separated mission names")
     p.add_argument("--controllers", default=DEFAULT_CONTROLLERS,
@@ -620,6 +684,9 @@ def parse_args(argv):
     unknown = [c for c in args.controllers if c not in VARIANTS]
     if unknown:
         p.error(f"unknown controller {unknown[0]!r} (known: {', '.join(VARIANTS)})")
+    args.paths = ["inprocess"] if args.quick else [x for x in args.paths.split(",") if x]
+    if any(x not in PATHS for x in args.paths) or not args.paths:
+        p.error(f"--paths: expected names of {', '.join(PATHS)}, got {','.join(args.paths) or 'none'!r}")
     if not args.missions or not args.controllers:
         p.error("--missions and --controllers need at least one name each")
     for name in args.missions + [args.sweep_mission]:
@@ -634,19 +701,26 @@ def main(argv=None) -> int:
 def _main(argv) -> int:
     args = parse_args(argv)
     out = writable_dir(args.out, "--out")
-    paths = ("inprocess",) if args.quick else PATHS
+    paths = tuple(args.paths)
     cases = comparison_cases(args.missions, args.controllers, paths, args.seed)
     if args.wind:
         cases += outdoor_cases(args.missions, args.controllers, paths, args.seed)
     if args.sweep:
         cases += [c for c in sweep_cases(args.sweep_mission, args.controllers, args.seed, outdoor=args.wind)
-                  if not (args.quick and c.path == "mavlink")]
+                  if c.path in paths or (c.path == "link_model" and "inprocess" in paths and args.quick)]
     rows = run_all(cases, args.workers, args.dask)
     compare_rows = [r for r in rows if r["group"] != "sweep"]
     sweep_rows = [r for r in rows if r["group"] == "sweep"]
     (out / "results.json").write_text(json.dumps(without_traces(rows), indent=1) + "\n")
-    title = "Controller comparison" + (" (quick: in-process only)" if args.quick else "")
-    (out / "results.md").write_text(results_markdown(compare_rows, sweep_rows, title))
+    title = "Controller comparison" + (" (quick: in-process only)" if args.quick else
+                                       "" if paths == PATHS else f" ({', '.join(paths)})")
+    text = results_markdown(compare_rows, sweep_rows, title)
+    if args.wind_step:
+        step_controllers = [c for c in args.controllers if VARIANTS[c][2].get("disturbance_estimation")]
+        step_rows = [wind_step_row(c, w, e) for e in (0.0, MODEL_ERROR) for c in step_controllers for w in WIND_STEPS_N]
+        (out / "wind_step.json").write_text(json.dumps(step_rows, indent=1) + "\n")
+        text += "\n".join(wind_step_markdown(step_rows)) + "\n"
+    (out / "results.md").write_text(text)
     if not args.no_plots:
         plot_errors(compare_rows, out)
         plot_sweeps(sweep_rows, out)

@@ -117,16 +117,22 @@ class Flight:
         self.control = cols
         return cols
 
-    def error_after(self, t_from: float, phases=("takeoff", "mission", "landing"),
-                    crawl_height: float = 1.0) -> tuple[float, float]:
-        """(RMS, max) of the position error norm for mission time >= t_from in ``phases``, without the
-        final crawl (reference within ``crawl_height`` of the ground, [flight] land_crawl_height): that
-        crawl looks for the ground through the estimate, and its reference goes below it on purpose."""
+    def tracking_mask(self, phases=("takeoff", "mission", "landing"), crawl_height: float = 1.0) -> np.ndarray:
+        """Control records in ``phases`` with a mission time, without the final crawl (reference within
+        ``crawl_height`` of the ground, [flight] land_crawl_height): that crawl looks for the ground
+        through the estimate, and its reference goes below it on purpose."""
         c = self.control
         start = np.nonzero(np.isfinite(c["t_mission"]))[0]
         ground_z = c["pos_d_z"][start[0]] if start.size else np.nan
         crawl = (c["phase_name"] == "landing") & (c["pos_d_z"] > ground_z - crawl_height - 1e-6)
-        mask = (c["t_mission"] >= t_from) & np.isin(c["phase_name"], phases) & ~crawl
+        return np.isin(c["phase_name"], phases) & np.isfinite(c["t_mission"]) & ~crawl
+
+    def error_after(self, t_from: float, phases=("takeoff", "mission", "landing"),
+                    crawl_height: float = 1.0) -> tuple[float, float]:
+        """(RMS, max) of the position error norm for mission time >= t_from in ``phases``, without the
+        final crawl (``tracking_mask``)."""
+        c = self.control
+        mask = (c["t_mission"] >= t_from) & self.tracking_mask(phases, crawl_height)
         e = c["err_norm"][mask]
         return float(np.sqrt(np.mean(e * e))), float(np.max(e))
 
