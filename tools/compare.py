@@ -279,7 +279,7 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
                      "--disturbance", case.disturbance, "--seed", str(case.seed), "--vehicle", str(vehicle_file),
                      "--wind", f"{case.wind_n!r},0,0", "--turbulence", repr(case.turbulence_n)]
         companion_args = ["--controller", name, "--rate", repr(MAVLINK_RATE_HZ),
-                          "--config", str(cfg), "--latency-compensation", repr(2 * case.latency_s), "--quiet"]
+                          "--config", str(cfg), "--latency-compensation", repr(2 * case.latency_s)]
         flight = fly(case.mission, mock_args, companion_args, log_dir=tmp / "logs",
                      connect="udpout" if case.latency_s > 0 else "udpin")
         if flight.log_path is None:
@@ -310,7 +310,9 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
     sigma_d = np.stack([c[f"sigma_d_{a}"] for a in "xyz"], axis=1)[flying][mask]
     att = [np.degrees(4 * np.arctan(np.linalg.norm(mrp_relative(s, d)))) for s, d in zip(sigma, sigma_d)
            if np.isfinite(d).all()]
-    failure = "" if flight.returncode == 0 else f"companion exit {flight.returncode}"
+    reason = next((line.split("result: ", 1)[1].strip() for line in reversed(flight.stdout.splitlines())
+                   if "result: " in line), "")
+    failure = "" if flight.returncode == 0 else f"companion exit {flight.returncode}" + (f": {reason[:100]}" if reason else "")
     if mask.any() and err[mask].max() > FAIL_POSITION_ERROR_M:
         failure = failure or "position error over 0.5 m"
     step = max(1, int(round(MAVLINK_RATE_HZ / TRACE_RATE_HZ)))
