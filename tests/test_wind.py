@@ -124,3 +124,29 @@ def test_companion_config_overlay_turns_d_hat_on_over_mavlink(tmp_path):
         errors[name] = float(np.sqrt(np.mean(c["err_norm"][hover] ** 2)))
     assert errors["paper"] > 0.1
     assert errors["dhat"] < 0.1 * errors["paper"]
+
+
+def test_companion_config_sets_msmc_keys_replacing_the_files_own(tmp_path):
+    """A variant may turn off what the base file turns on: the key is replaced, not repeated (TOML refuses that)."""
+    from companion.settings import load_settings
+    from companion.tools.fly_mock import companion_config
+
+    base = tmp_path / "base.toml"
+    base.write_text((ROOT / "config" / "companion.toml").read_text().split("\n[msmc]\n")[0]
+                    + "\n[msmc]\nk3 = 16.0\ndrag_estimation = true   # on\n")
+    path = companion_config(tmp_path / "v.toml", "drag_estimation = false\ndisturbance_estimation = true\n", base)
+    _, gains = load_settings(path)
+    assert gains.k3 == 16.0 and not gains.drag_estimation and gains.disturbance_estimation
+    assert path.read_text().count("drag_estimation") == 1
+    _, paper = load_settings(companion_config(tmp_path / "p.toml", "disturbance_estimation = true\n", base,
+                                              flight_gains=False))
+    assert paper.k3 != 16.0 and not paper.drag_estimation and paper.disturbance_estimation
+
+
+def test_flight_variants_refuses_bad_input_in_one_line():
+    proc = subprocess.run([sys.executable, "-m", "companion.tools.flight_variants", "--variant", "novalue",
+                           "--missions", "circle"], capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    proc = subprocess.run([sys.executable, "-m", "companion.tools.flight_variants", "--missions", "nowhere"],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "nowhere" in proc.stderr

@@ -29,18 +29,22 @@ from companion.console import Parser, UsageError, number, run
 
 
 def companion_config(path: Path, msmc: str = "", base: Path | None = None, flight_gains: bool = True) -> Path:
-    """Write ``base`` (default config/companion.toml) to ``path`` with ``msmc`` (TOML lines) added to its [msmc].
+    """Write ``base`` (default config/companion.toml) to ``path`` with ``msmc`` (TOML lines) set in its [msmc].
 
-    ``flight_gains=False`` drops the base's own [msmc] overrides (the last table of the file),
-    so that the MSMC flies the paper's gains of config/controller.toml.
+    A key of ``msmc`` that the base's [msmc] (the last table of the file) already sets replaces
+    that line; the others are added. ``flight_gains=False`` drops the base's own [msmc] keys, so
+    that the MSMC flies the paper's gains of config/controller.toml.
     """
     text = (base or CONFIG_DIR / "companion.toml").read_text()
     header = "\n[msmc]\n"
-    if not flight_gains and header in text:
-        text = text[:text.index(header) + len(header)]
-    if msmc:
-        text = text.replace(header, header + msmc.rstrip("\n") + "\n", 1) if header in text else text + header + msmc
-    path.write_text(text)
+    head, table = text.split(header, 1) if header in text else (text, "")
+    if not flight_gains:
+        table = ""
+    for line in (ln.strip() for ln in msmc.splitlines() if ln.strip()):
+        key = re.escape(line.split("=", 1)[0].strip())
+        own = re.compile(rf"^{key}\s*=.*$", re.M)
+        table = own.sub(lambda _: line, table, count=1) if own.search(table) else table.rstrip("\n") + "\n" + line + "\n"
+    path.write_text(head + header + table.lstrip("\n") if (table or header in text) else head)
     return path
 
 
@@ -113,16 +117,22 @@ class Flight:
         self.control = cols
         return cols
 
-    def error_after(self, t_from: float, phases=("takeoff", "mission", "landing"),
-                    crawl_height: float = 1.0) -> tuple[float, float]:
-        """(RMS, max) of the position error norm for mission time >= t_from in ``phases``, without the
-        final crawl (reference within ``crawl_height`` of the ground, [flight] land_crawl_height): that
-        crawl looks for the ground through the estimate, and its reference goes below it on purpose."""
+    def tracking_mask(self, phases=("takeoff", "mission", "landing"), crawl_height: float = 1.0) -> np.ndarray:
+        """Control records in ``phases`` with a mission time, without the final crawl (reference within
+        ``crawl_height`` of the ground, [flight] land_crawl_height): that crawl looks for the ground
+        through the estimate, and its reference goes below it on purpose."""
         c = self.control
         start = np.nonzero(np.isfinite(c["t_mission"]))[0]
         ground_z = c["pos_d_z"][start[0]] if start.size else np.nan
         crawl = (c["phase_name"] == "landing") & (c["pos_d_z"] > ground_z - crawl_height - 1e-6)
-        mask = (c["t_mission"] >= t_from) & np.isin(c["phase_name"], phases) & ~crawl
+        return np.isin(c["phase_name"], phases) & np.isfinite(c["t_mission"]) & ~crawl
+
+    def error_after(self, t_from: float, phases=("takeoff", "mission", "landing"),
+                    crawl_height: float = 1.0) -> tuple[float, float]:
+        """(RMS, max) of the position error norm for mission time >= t_from in ``phases``, without the
+        final crawl (``tracking_mask``)."""
+        c = self.control
+        mask = (c["t_mission"] >= t_from) & self.tracking_mask(phases, crawl_height)
         e = c["err_norm"][mask]
         return float(np.sqrt(np.mean(e * e))), float(np.max(e))
 
