@@ -110,7 +110,7 @@ class Flight:
                                                         "estimate's height error, m")
     land_crawl_speed: float = param(0.2, 0.05, 1.0, doc="speed of the final crawl to the ground (PX4 "
                                                        "MPC_LAND_CRWL), m/s")
-    land_crawl_depth: float = param(1.0, 0.0, 20.0, doc="how far below the estimated ground the crawl goes "
+    land_crawl_depth: float = param(1.5, 0.0, 20.0, doc="how far below the estimated ground the crawl goes "
                                                        "before touch-down counts as missing, m")
     low_altitude: float = param(1.0, 0.0, 100.0, doc="below this height a stale link commands Land, not Hold, m")
     touchdown_lag: float = param(0.2, 0.01, 2.0, doc="how far the crawling reference must get below the "
