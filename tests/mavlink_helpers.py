@@ -239,6 +239,9 @@ def wait_line(proc, pattern: str, lines: list):
     return None
 
 
+STAMP_SLACK = 0.005   # s: a tlog record is stamped when written, after the receipt the companion times from
+
+
 def autopilot_lost_timing(records) -> tuple[float, float]:
     """From a .tlog of a flight whose autopilot died: (seconds from its last heartbeat to the companion's
     "no autopilot heartbeat" verdict, how many setpoints were sent after the stale-telemetry verdict)."""

@@ -29,7 +29,7 @@ import pytest
 
 from companion.tools import px4_sitl
 from companion.tools.fly_mock import COMPANION
-from mavlink_helpers import autopilot_lost_timing, tlog_records, wait_line
+from mavlink_helpers import STAMP_SLACK, autopilot_lost_timing, tlog_records, wait_line
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -160,7 +160,7 @@ def test_px4_killed_mid_flight_companion_stops_and_exits(flights):
     assert "no fresh telemetry" in r["stdout"] and "no autopilot heartbeat" in r["stdout"], r["stdout"][-3000:]
     assert "summary:" in r["stdout"] and "Traceback" not in r["stderr"]
     delay, late_setpoints = autopilot_lost_timing(tlog_records(r["log"]))
-    assert HEARTBEAT_LOST <= delay <= HEARTBEAT_LOST + VERDICT_MARGIN, delay
+    assert HEARTBEAT_LOST - STAMP_SLACK <= delay <= HEARTBEAT_LOST + VERDICT_MARGIN, delay
     assert late_setpoints == 0
 
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from companion.tools.fly_mock import COMPANION, fly, start_mock_process, stop_process
-from mavlink_helpers import autopilot_lost_timing, tlog_records, wait_line
+from mavlink_helpers import STAMP_SLACK, autopilot_lost_timing, tlog_records, wait_line
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -61,7 +61,7 @@ def test_mock_killed_mid_flight_companion_detects_it_stops_and_exits(tmp_path, c
     assert "no fresh telemetry" in flight.stdout and "no autopilot heartbeat" in flight.stdout, flight.stdout
     assert "summary:" in flight.stdout and "Traceback" not in flight.stderr
     delay, late_setpoints = autopilot_lost_timing(tlog_records(flight.log_path))
-    assert HEARTBEAT_LOST <= delay <= HEARTBEAT_LOST + VERDICT_MARGIN, delay
+    assert HEARTBEAT_LOST - STAMP_SLACK <= delay <= HEARTBEAT_LOST + VERDICT_MARGIN, delay
     assert late_setpoints == 0     # they stop at the stale-telemetry verdict; after it only Hold, never answered
 
 
