@@ -26,6 +26,8 @@ from companion.tools.fly_mock import fly  # noqa: E402
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+from mavlink_helpers import tlog_records  # noqa: E402
+
 RMS_BOUND = 0.05
 PAPER = ["--vehicle", "paper"]
 PARAMETER_ERROR = "mass_initial = 0.8\ninertia_initial = [0.02, 0.02, 0.024]\n"
@@ -43,14 +45,7 @@ def _wait_for(proc, pattern: str, lines: list, timeout_lines: int = 100000) -> b
 
 
 def _tlog_messages(path):
-    mlog = mavutil.mavlink_connection(str(path), dialect="common")
-    out = []
-    while True:
-        m = mlog.recv_msg()
-        if m is None:
-            return out
-        if m.get_type() != "BAD_DATA":
-            out.append(m)
+    return [m for _, _, m in tlog_records(path)]
 
 
 def _summary_rms(stdout: str) -> dict:
