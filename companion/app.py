@@ -386,17 +386,14 @@ class Companion:
         return int(self.flight.exit_code)
 
     def _pass(self, timeout: float) -> None:
-        """Wait for data, decode everything waiting, and step the controller on the newest state."""
+        """Wait for data, decode everything waiting, and step the controller on each fresh state as it comes
+        (a state is answered before the next datagram is read: every telemetry sample gets its setpoint,
+        in order; the step's rate limit still holds)."""
         self.link.wait(timeout)
         now = time.monotonic()
-        fresh = False
-        arrival = 0.0
         for msg in self.link.receive():
             if self.router.route(msg, now):
-                fresh = True
-                arrival = time.perf_counter()
-        if fresh:
-            self._on_fresh_state(arrival, time.monotonic())
+                self._on_fresh_state(time.perf_counter(), time.monotonic())
         self._maybe_fall_back_telemetry(now)
         self.commands.poll(now)
         self._collect_results(now)

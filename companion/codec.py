@@ -164,11 +164,13 @@ def _make_decoder(cls):
     return decoded, scope["parse"]
 
 
-# The hot messages: sent (PACKED) or received (PARSED) once per control period by the companion or the mock.
+# The hot messages: sent (PACKED) or received (PARSED) at the control rate by the companion or the mock,
+# and those received at stream rates (PX4's 10 Hz and 5 Hz streams, commands, TIMESYNC).
 PACKED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_target_message,
           mavlink2.MAVLink_debug_float_array_message)
-PARSED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_target_message,
-          mavlink2.MAVLink_debug_float_array_message)
+PARSED = PACKED + tuple(getattr(mavlink2, f"MAVLink_{name}_message") for name in (
+    "heartbeat", "timesync", "extended_sys_state", "distance_sensor", "gps_raw_int", "sys_status",
+    "command_long", "command_ack", "attitude_target", "local_position_ned", "attitude_quaternion"))
 PACK = {cls.id: packer(cls.msgname) for cls in PACKED}
 _PARSE = {cls.id: _make_decoder(cls)[1] for cls in PARSED}
 pack_odometry = PACK[mavlink2.MAVLINK_MSG_ID_ODOMETRY]

@@ -257,23 +257,24 @@ class Telemetry:
     def _accept(self, t: float, pos, vel, q, omega, resets: int = 0) -> bool:
         if not t > self.time:
             return self._reject("old timestamp")
-        values = (*pos, *vel, *q, *omega)
-        if not all(math.isfinite(v) for v in values):
+        isfinite = math.isfinite
+        if not all(isfinite(v) for v in (*pos, *vel, *q, *omega)):
             return self._reject("not finite")
-        p = np.array(pos, dtype=np.float64)
-        v = np.array(vel, dtype=np.float64)
-        w = np.array(omega, dtype=np.float64)
-        quat = np.array(q, dtype=np.float64)
-        qn = float(np.sqrt(quat @ quat))
+        q0, q1, q2, q3 = q
+        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         if not 0.9 < qn < 1.1:
             return self._reject("quaternion not unit")
-        if float(np.abs(p).max()) > self.limits.max_position:
+        lim = self.limits
+        if max(abs(pos[0]), abs(pos[1]), abs(pos[2])) > lim.max_position:
             return self._reject("position out of range")
-        if float(np.sqrt(v @ v)) > self.limits.max_speed:
+        if math.sqrt(vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]) > lim.max_speed:
             return self._reject("velocity out of range")
-        if float(np.sqrt(w @ w)) > self.limits.max_rate:
+        if math.sqrt(omega[0] * omega[0] + omega[1] * omega[1] + omega[2] * omega[2]) > lim.max_rate:
             return self._reject("body rate out of range")
-        self.state = VehicleState(p, self.velocity_filter(t, p, v, resets), quat_to_mrp(quat / qn), w)
+        p = np.array(pos, dtype=np.float64)
+        quat = np.array((q0 / qn, q1 / qn, q2 / qn, q3 / qn))
+        self.state = VehicleState(p, self.velocity_filter(t, p, np.array(vel, dtype=np.float64), resets),
+                                  quat_to_mrp(quat), np.array(omega, dtype=np.float64))
         self.time = t
         self.accepted += 1
         return True

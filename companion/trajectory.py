@@ -233,6 +233,7 @@ class Trajectory:
         self.starts = np.cumsum([0.0] + [s.duration for s in self.segments[:-1]])
         self.duration = float(self.starts[-1] + self.segments[-1].duration)
         self._start_list = [float(v) for v in self.starts]
+        self._last_sample: tuple[float, Reference | None] = (math.nan, None)
 
     def segment_index(self, t: float) -> int:
         return min(max(bisect.bisect_right(self._start_list, t) - 1, 0), len(self.segments) - 1)
@@ -260,6 +261,10 @@ class Trajectory:
         return pos, yaw
 
     def sample(self, t: float) -> Reference:
+        """The reference at time t [s] (the last one again if t repeats: a control step asks twice)."""
+        last_t, last = self._last_sample
+        if t == last_t:
+            return last
         i = self.segment_index(t)
         seg = self.segments[i]
         local = t - self.starts[i]
@@ -268,7 +273,9 @@ class Trajectory:
         if local > seg.duration:
             p[1:] = 0.0
             y[1:] = 0.0
-        return Reference(p[0], p[1], p[2], p[3], p[4], float(y[0, 0]), float(y[1, 0]), float(y[2, 0]))
+        ref = Reference(p[0], p[1], p[2], p[3], p[4], float(y[0, 0]), float(y[1, 0]), float(y[2, 0]))
+        self._last_sample = (t, ref)
+        return ref
 
     def translated(self, offset) -> "Trajectory":
         """The same trajectory moved by ``offset`` [m] in NED."""
