@@ -129,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds per lockstep period, a multiple of 0.002 (0.01)")
     p.add_argument("--lockstep-grace", type=number(0.0005, 10.0), default=0.05,
                    help="wall seconds to wait for a setpoint before advancing anyway (0.05)")
+    p.add_argument("--lockstep-pipeline", action="store_true",
+                   help="with --lockstep: a setpoint acts one period after the telemetry it answers (a link with "
+                        "one period of latency), and the mock simulates that period while the client computes")
     p.add_argument("--lockstep-spin", type=number(0.0, 0.1), default=0.0,
                    help="wall seconds of busy polling for a setpoint before blocking (0: block at once)")
     p.add_argument("--seed", type=number(0, 2 ** 31 - 1, int), default=0, help="seed of noise, gusts, losses")
@@ -168,6 +171,13 @@ def _main(argv: list[str] | None) -> int:
         print(f"sitl-mock: error: --lockstep-period must be a multiple of 0.002 s, got {args.lockstep_period:g}",
               file=sys.stderr)
         return 2
+    if args.lockstep_pipeline and not args.lockstep:
+        print("sitl-mock: error: --lockstep-pipeline needs --lockstep", file=sys.stderr)
+        return 2
+    if args.lockstep_pipeline and args.latency > 0.0:
+        print("sitl-mock: error: --lockstep-pipeline is one period of latency already; leave out --latency",
+              file=sys.stderr)
+        return 2
     try:
         vehicle = load_vehicle(args.vehicle)
     except ConfigError as exc:
@@ -181,7 +191,8 @@ def _main(argv: list[str] | None) -> int:
                   remote_host=args.remote_host, bind_host=args.bind, vehicle=vehicle, disturbance=args.disturbance,
                   wind=args.wind, turbulence=args.turbulence,
                   speed=args.speed, lockstep=args.lockstep, lockstep_period=args.lockstep_period,
-                  lockstep_grace=args.lockstep_grace, lockstep_spin=args.lockstep_spin, seed=args.seed, quiet=args.quiet,
+                  lockstep_grace=args.lockstep_grace, lockstep_spin=args.lockstep_spin,
+                  lockstep_pipeline=args.lockstep_pipeline, seed=args.seed, quiet=args.quiet,
                   loss_in=args.loss if args.loss_in is None else args.loss_in,
                   loss_out=args.loss if args.loss_out is None else args.loss_out, latency=args.latency,
                   blackouts=tuple(args.blackout), mass_changes=tuple(args.mass_change), gusts=tuple(args.gust),
@@ -206,7 +217,8 @@ def _main(argv: list[str] | None) -> int:
             return 2
     if not args.quiet:
         g, o, d = server.links
-        mode = "lockstep" if args.lockstep else f"speed {args.speed:g}"
+        mode = (("pipelined lockstep" if args.lockstep_pipeline else "lockstep") if args.lockstep
+                else f"speed {args.speed:g}")
         def remote(link):
             return f"{link.remote[0]}:{link.remote[1]}" if link.remote else "its first client"
         print(f"[sitl_mock] PX4 SITL stand-in: system {server.sysid}, vehicle {vehicle.name}, disturbance "

@@ -89,7 +89,10 @@ class Link:
         self.faults = faults or Faults()
         self.inbox: deque = deque()
         self.outbox: deque = deque()
-        self.setpoints_received = 0
+        self.setpoints_received = 0               # the client's own setpoints, lost ones included (they pace)
+        self.newest_stamp_ms = -math.inf          # the newest time_boot_ms among them
+        self.hold_from_ms: float | None = None    # pipelined lockstep: hold setpoints stamped from then on,
+        self.hold_trailing = True                 # and what came after the last one handed over
         self.frame_ids: frozenset = frozenset()   # messages sent once per lockstep period (the client's frames)
         self.frames_lost = 0                      # of those, dropped by the simulated loss
         self.counters = dict(datagrams=0, messages=0, bad_crc=0, malformed=0, oversized=0, dropped_in=0,
@@ -151,17 +154,40 @@ class Link:
                     # Only the client's own setpoints pace the lockstep clock; PX4 obeys anyone's (so does
                     # the flight stack), but a second sender must not drive the simulation's time. One the
                     # simulated loss drops still paces it: the client did answer (no wall-clock grace).
-                    if addr == self.remote and m.target_system in (self.mav.srcSystem, 0):
+                    paces = addr == self.remote and m.target_system in (self.mav.srcSystem, 0)
+                    if paces:
                         self.setpoints_received += 1
+                        self.newest_stamp_ms = max(self.newest_stamp_ms, m.time_boot_ms)
                     else:
                         c["foreign_setpoints"] += 1
+                else:
+                    paces = False
                 if not lost:
                     c["messages"] += 1
-                    self.inbox.append((now + f.latency, m))
-        out = []
-        while self.inbox and self.inbox[0][0] <= now + 1e-12:
-            out.append(self.inbox.popleft()[1])
-        return out
+                    self.inbox.append((now + f.latency, paces, m))
+        inbox = self.inbox
+        due = 0
+        while due < len(inbox) and inbox[due][0] <= now + 1e-12:
+            due += 1
+        if self.hold_from_ms is not None:
+            due = self._releasable(due)
+        return [inbox.popleft()[2] for _ in range(due)]
+
+    def _releasable(self, due: int) -> int:
+        """Pipelined lockstep: how many of the first ``due`` inbox entries may be handled now. A setpoint
+        stamped from ``hold_from_ms`` on waits for a later period, and with it everything after it; any
+        other message goes with the setpoint after it (unless ``hold_trailing`` is off)."""
+        if not self.setpoints_received:
+            return due                      # a link that paces nothing is never held
+        inbox, limit = self.inbox, self.hold_from_ms
+        last = 0
+        for i in range(due):
+            _, paces, m = inbox[i]
+            if paces:
+                if m.time_boot_ms >= limit:
+                    return last
+                last = i + 1
+        return last if self.hold_trailing else due
 
     def _withheld(self, now: float, msg_id: int = -1) -> bool:
         """True if a message sent now is not sent: nowhere to send, blackout or simulated loss."""

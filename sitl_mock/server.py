@@ -12,6 +12,7 @@ import math
 import select
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,6 +67,7 @@ class Options:
     lockstep_period: float = 0.01
     lockstep_grace: float = 0.05
     lockstep_spin: float = LOCKSTEP_SPIN
+    lockstep_pipeline: bool = False
     seed: int = 0
     quiet: bool = False
     loss_in: float = 0.0
@@ -517,36 +519,64 @@ class MockServer:
             self.wait((self.t + TICK - (time.monotonic() - wall0) * speed) / speed)
 
     def _run_lockstep(self) -> None:
-        ticks_per_period = max(1, int(round(self.opt.lockstep_period / TICK)))
+        """One period per setpoint of the client. Serial: each period waits for the answer to the frame
+        (the per-period telemetry) just sent, and applies it. Pipelined: each period waits for the
+        answer to the frame before, by its stamp (time_boot_ms = the answered telemetry's time, as the
+        companion stamps its setpoints), and applies it: a link with one period of latency, and the
+        client computes the next answer while the mock simulates this period."""
+        period = self.opt.lockstep_period
+        ticks_per_period = max(1, int(round(period / TICK)))
         grace = self.opt.lockstep_grace
+        lag = 1 if self.opt.lockstep_pipeline else 0
         while self.running and not any(link.counters["datagrams"] for link in self.links):
             for link in self.links:
                 self._send_message(link, ID["HEARTBEAT"], self.telemetry)
             self.wait(0.25)
             self.poll_input()
         self._emit_telemetry()
+        first_frame_t = self.t
         consumed = sum(link.setpoints_received for link in self.links)
-        lost_seen = 0
+        lost_at_start = deque([0] * (lag + 2), maxlen=lag + 2)     # frames lost, at each recent period start
         while self.running and self.t < self.opt.duration:
-            start = time.monotonic()
+            start = now = time.monotonic()
             deadline = start + grace
             spin_until = start + self.opt.lockstep_spin
-            lost = sum(link.frames_lost for link in self.links)
-            while lost == lost_seen:           # a frame the simulated loss dropped gets no answer: no wait
+            lost_at_start.append(sum(link.frames_lost for link in self.links))
+            answered_t = self.t - lag * period                     # the time of the frame this period answers
+            # No wait when that frame was lost (simulated loss: no answer will come) or never sent.
+            wait = lost_at_start[-1 - lag] == lost_at_start[-2 - lag] and answered_t > first_frame_t - 1e-9
+            hold_from_ms = (answered_t + 0.5 * period) * 1e3
+            if lag:
+                self._hold_setpoints(hold_from_ms)
+            received = consumed
+            while wait:
                 self.poll_input()
-                received = sum(link.setpoints_received for link in self.links)
                 now = time.monotonic()
-                if received > consumed or now >= deadline:
-                    self.graces += received <= consumed
+                if lag:
+                    answered = any(link.newest_stamp_ms >= hold_from_ms - period * 1e3 for link in self.links)
+                else:
+                    received = sum(link.setpoints_received for link in self.links)
+                    answered = received > consumed
+                if answered or now >= deadline:
+                    self.graces += not answered
                     break
                 self.wait(0.0 if now < spin_until else deadline - now)
-            else:
+            if lag:
+                self._hold_setpoints(hold_from_ms, trailing=wait and not answered)
+                self.poll_input()
+            elif not wait:
                 self.poll_input()
                 received = sum(link.setpoints_received for link in self.links)
-            lost_seen = lost
             consumed = received
             for _ in range(ticks_per_period):
                 self.tick()
+
+    def _hold_setpoints(self, stamp_ms: float, trailing: bool = False) -> None:
+        """Let the links hand over only setpoints stamped before ``stamp_ms`` [ms] and what came before
+        each; what came after the last, too, if ``trailing`` (the client did not answer in time)."""
+        for link in self.links:
+            link.hold_from_ms = stamp_ms
+            link.hold_trailing = not trailing
 
     def close(self) -> None:
         for link in self.links:

@@ -112,9 +112,9 @@ class Client:
         return self.command(176, base_mode, main, sub)
 
     def rates(self, roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0, thrust: float = 0.0,
-              type_mask: int = 128):
-        """SET_ATTITUDE_TARGET with body rates [rad/s] and normalised thrust."""
-        self.mav.set_attitude_target_send(0, self.target_system, 1, type_mask, [1.0, 0.0, 0.0, 0.0],
+              type_mask: int = 128, time_boot_ms: int = 0):
+        """SET_ATTITUDE_TARGET with body rates [rad/s] and normalised thrust (stamped ``time_boot_ms``)."""
+        self.mav.set_attitude_target_send(time_boot_ms, self.target_system, 1, type_mask, [1.0, 0.0, 0.0, 0.0],
                                           roll, pitch, yaw, thrust)
 
     def close(self):

@@ -80,9 +80,55 @@ def test_same_seed_gives_same_trajectory(mock_factory):
     np.testing.assert_array_equal(a, b)
 
 
+def _script(client, n: int) -> None:
+    """The pilot's answer to the frame of period ``n``: idle, then arm and switch to OFFBOARD, climb, roll."""
+    if n == 305:
+        client.mav.command_long_send(client.target_system, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+        client.mav.command_long_send(client.target_system, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)
+    client.rates(0.3 * np.sin(0.02 * n) if n > 350 else 0.0, 0.0, 0.1, 0.0 if n < 310 else 0.65,
+                 time_boot_ms=10 * n)
+
+
+def _fly_scripted(mock_factory, instance: int, *args: str, late: bool = False) -> dict:
+    """ODOMETRY by period for 5 simulated s, each frame answered by ``_script`` of its period; ``late``:
+    by ``_script`` of the period before (the first frame unanswered: the mock advances after its grace)."""
+    mock = mock_factory("--lockstep", "--quiet", "--vehicle", "sih", "--disturbance", "gusts", "--seed", "42",
+                        "--lockstep-grace", "0.3", *args, instance=instance)
+    client = mock.connect()
+    pilot = LockstepPilot(client, "ODOMETRY", 0.01)
+    m = pilot.start()
+    track, first = {}, None
+    while pilot.sim_time() < 5.0:
+        n = round(m.time_usec / 1e4)
+        first = n if first is None else first
+        if not late:
+            _script(client, n)
+        elif n > first:
+            _script(client, n - 1)
+        m = pilot.next_frame()
+        track[round(m.time_usec / 1e4)] = (m.x, m.y, m.z, *m.q, m.vx, m.vy, m.vz)
+    return track
+
+
+def test_pipelined_lockstep_applies_each_answer_one_period_later(mock_factory):
+    """--lockstep-pipeline flies exactly what the serial lockstep flies when every answer comes one frame
+    late: the one-period link delay, deterministic although the mock no longer waits for the answer to
+    the frame it has just sent."""
+    pipelined = _fly_scripted(mock_factory, 15, "--lockstep-pipeline")
+    serial_late = _fly_scripted(mock_factory, 16, late=True)
+    serial = _fly_scripted(mock_factory, 17)
+    periods = sorted(set(pipelined) & set(serial_late) & set(serial))
+    assert len(periods) > 450 and periods[-1] >= 499
+    a, b, c = (np.array([t[k] for k in periods]) for t in (pipelined, serial_late, serial))
+    assert a[-1, 2] < -0.5, "did not take off"
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a[:, :3], c[:, :3])
+
+
 def test_bad_cli_flags_give_one_line_and_exit_2(tmp_path):
     for args in (["--speed", "-3"], ["--vehicle", str(tmp_path / "missing.toml")], ["--lockstep-period", "0.003"],
-                 ["--gust", "1:2:3"]):
+                 ["--gust", "1:2:3"], ["--lockstep-pipeline"],
+                 ["--lockstep", "--lockstep-pipeline", "--latency", "0.02"]):
         r = subprocess.run([sys.executable, "-m", "sitl_mock", *args], cwd=REPO, capture_output=True, text=True,
                            timeout=60)
         assert r.returncode == 2, (args, r.stderr)

@@ -2,7 +2,8 @@
 
     python tools/bench_companion.py [--repeat 5] [--skip-realtime]     (or companion-bench-link)
 
-Prints, as the median and the range over ``--repeat`` runs:
+Prints, as the median and the range over ``--repeat`` runs, in serial and in pipelined lockstep
+(``--lockstep-pipeline``: each setpoint acts one period later, and the two processes work at once):
 - the end-to-end real-time factor of the paper mission in lockstep (simulated seconds / wall
   seconds of the whole run, process start-up included; goal >= 20x) and of the flight loop
   alone (goal >= 40x);
@@ -74,10 +75,25 @@ def main(argv=None) -> int:
 def _main(argv) -> int:
     args = build_parser().parse_args(argv)
     print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
-    runs = [run(["--lockstep"], [], "lockstep") for _ in range(max(1, args.repeat))]
+    for mode, mock_args in (("lockstep", ["--lockstep"]),
+                            ("pipelined lockstep", ["--lockstep", "--lockstep-pipeline"])):
+        runs = [run(mock_args, [], mode) for _ in range(max(1, args.repeat))]
+        show_lockstep(mode, runs)
+    if not args.skip_realtime:
+        f, c, _ = run([], ["--rate", "100"], "real time")
+        lat = c["latency_ms"]
+        found = re.search(r"cpu ([\d.]+) s in ([\d.]+) s", f.stdout)
+        print(f"real time at 100 Hz: {lat.size} steps; telemetry-to-setpoint median "
+              f"{np.median(lat):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms; companion cpu "
+              f"{float(found.group(1)):.2f} s over {float(found.group(2)):.2f} s = "
+              f"{100 * float(found.group(1)) / float(found.group(2)):.1f} % of one core")
+    return 0
+
+
+def show_lockstep(mode: str, runs: list) -> None:
     fig = {k: [r[2][k] for r in runs] for k in runs[0][2]}
     sim = fig["sim"][0]
-    print(f"lockstep paper mission, {len(runs)} runs, {sim:.1f} s simulated:")
+    print(f"{mode} paper mission, {len(runs)} runs, {sim:.1f} s simulated:")
     print(f"  real-time factor including start-up: {spread(fig['rtf_total'])} x (wall {spread(fig['wall'])} s, "
           f"of it before the flight {spread(fig['startup_wall'])} s)")
     print(f"  real-time factor of the flight loop: {spread(fig['rtf_flight'])} x")
@@ -88,15 +104,6 @@ def _main(argv) -> int:
     lat = np.concatenate([r[1]["latency_ms"] for r in runs])
     print(f"  telemetry-to-setpoint ({lat.size} steps): median {np.median(lat):.3f} ms, "
           f"p99 {np.percentile(lat, 99):.3f} ms, max {np.max(lat):.3f} ms")
-    if not args.skip_realtime:
-        f, c, _ = run([], ["--rate", "100"], "real time")
-        lat = c["latency_ms"]
-        found = re.search(r"cpu ([\d.]+) s in ([\d.]+) s", f.stdout)
-        print(f"real time at 100 Hz: {lat.size} steps; telemetry-to-setpoint median "
-              f"{np.median(lat):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms; companion cpu "
-              f"{float(found.group(1)):.2f} s over {float(found.group(2)):.2f} s = "
-              f"{100 * float(found.group(1)) / float(found.group(2)):.1f} % of one core")
-    return 0
 
 
 if __name__ == "__main__":
