@@ -41,6 +41,7 @@ class ControlStep:
         self.link = None
         self.predictor = StatePredictor(rate_time_constant=cfg.rate_loop.time_constant)
         self.rate_max = np.radians(np.array(cfg.limits.rate_max_deg_s))
+        self._rate_max = self.rate_max.tolist()
         self.step_period = 1.0 / rate
         self.t_last_step = -math.inf
         self.steps = 0
@@ -172,15 +173,20 @@ class ControlStep:
         out = self.controller.step(t_effect, self.predictor.settled(predicted),
                                    flight.reference(t_effect) if horizon > 0 else ref, self.saturated)
         omega_c = self.omega_c
-        np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
-        if not (math.isfinite(out.thrust) and np.isfinite(out.omega_c).all()):
+        wanted = out.omega_c.tolist()
+        if not (math.isfinite(out.thrust) and all(math.isfinite(w) for w in wanted)):
+            np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
             self.record.set("T_d", out.thrust)
             return math.nan                 # refused at the wire; the caller stops control
+        saturated = False
+        for i, (w, w_max) in enumerate(zip(wanted, self._rate_max)):
+            saturated = saturated or abs(w) > w_max
+            omega_c[i] = min(max(w, -w_max), w_max)
         raw = self.cfg.thrust_model.to_normalised(out.thrust)
         lim = self.cfg.limits
         thrust = min(max(raw, lim.thrust_min), lim.thrust_max)
         self.predictor.record(t_effect, omega_c, self.cfg.thrust_model.to_newton(thrust))
-        self.saturated = raw >= lim.thrust_max or bool(np.any(np.abs(out.omega_c) > self.rate_max))
+        self.saturated = raw >= lim.thrust_max or saturated
         self.last_thrust = thrust
         self._track(state, ref, flight)
         rec = self.record

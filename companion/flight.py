@@ -521,7 +521,7 @@ class FlightSequence:
         cfg = self.cfg
         fence = cfg.geofence
         rel = state.position - self.home
-        if fence.enabled and self.phase != Phase.LANDING and (np.any(rel < fence.min) or np.any(rel > fence.max)):
+        if fence.enabled and self.phase != Phase.LANDING and not fence.contains(rel):
             why = f"geofence crossed at {np.array2string(rel, precision=1)} m from home"
             if fence.action == "px4_land":
                 self._abort_to_px4(Mode.LAND, why, now, actions, wait_disarm=True)

@@ -48,6 +48,10 @@ class Geofence:
     action: str = param("land", choices=("land", "px4_land"), required=True,
                         doc="land = controlled landing here; px4_land = PX4 AUTO.LAND")
 
+    def contains(self, rel) -> bool:
+        """True if ``rel`` [m, NED from the take-off point] lies inside the box (its faces included)."""
+        return all(lo <= r <= hi for r, lo, hi in zip(rel.tolist(), self.min, self.max))
+
     def validate(self, where: str) -> None:
         for i, axis in enumerate("xyz"):
             if not self.min[i] < 0.0 < self.max[i]:

@@ -458,9 +458,14 @@ class MockServer:
             for link in self.links:
                 link.set_ids(sysid, compid)
 
-    def poll_input(self) -> None:
-        """Handle every datagram waiting on any link (no blocking)."""
+    def poll_input(self, readable: list | None = None) -> None:
+        """Handle every datagram waiting on any link (no blocking); ``readable``: the links select found
+        readable just before (default: ask select), the others are read only for delayed messages due."""
+        if readable is None:
+            readable = self.wait(0.0)
         for link in self.links:
+            if link not in readable and not link.inbox:
+                continue
             for msg in link.receive(self.t):
                 try:
                     self._handle(link, msg)
@@ -490,13 +495,15 @@ class MockServer:
         self._report()
         self._emit_telemetry()
         for link in self.links:
-            link.flush(self.t)
+            if link.outbox:
+                link.flush(self.t)
 
-    def wait(self, timeout: float) -> None:
+    def wait(self, timeout: float) -> list:
+        """Block up to ``timeout`` [s] until a link is readable; the readable links (all of them on an error)."""
         try:
-            select.select(self.links, [], [], max(0.0, timeout))
+            return select.select(self.links, [], [], max(0.0, timeout))[0]
         except (InterruptedError, ValueError, OSError):
-            pass
+            return self.links
 
     def run(self) -> None:
         warm_up(self.vehicle)
@@ -549,8 +556,9 @@ class MockServer:
             if lag:
                 self._hold_setpoints(hold_from_ms)
             received = consumed
+            readable = None
             while wait:
-                self.poll_input()
+                self.poll_input(readable)
                 now = time.monotonic()
                 if lag:
                     answered = any(link.newest_stamp_ms >= hold_from_ms - period * 1e3 for link in self.links)
@@ -560,7 +568,7 @@ class MockServer:
                 if answered or now >= deadline:
                     self.graces += not answered
                     break
-                self.wait(0.0 if now < spin_until else deadline - now)
+                readable = self.wait(0.0 if now < spin_until else deadline - now)
             if lag:
                 self._hold_setpoints(hold_from_ms, trailing=wait and not answered)
                 self.poll_input()

@@ -3,7 +3,8 @@
     python tools/soak.py [--hours 2] [--mission paper_takeoff_hover_land] [--rate 100] [--json FILE]
 
 The companion chains the missions itself (``--repeat N``: land, disarm, arm, take off again) in one
-process, one log. Recorded: the companion's RSS at the end of every mission (and every 5 s of wall
+process, one log. The mock runs in pipelined lockstep (``--lockstep-pipeline``: each setpoint acts
+one period after its telemetry, and the two processes work at once). Recorded: the companion's RSS at the end of every mission (and every 5 s of wall
 time), the telemetry-to-setpoint latency percentiles per 10 simulated minutes, the tracking error
 (RMS in the mission phase) and m_hat at the end of every mission, and the size of the log.
 
@@ -167,8 +168,8 @@ def soak(sim_seconds: float, mission: str = "paper_takeoff_hover_land", rate: fl
         done.set()
 
     period = 1.0 / rate
-    flight = fly(mission, ["--lockstep", "--lockstep-period", f"{period:g}", "--lockstep-grace", "0.2", "--quiet",
-                           *mock_args],
+    flight = fly(mission, ["--lockstep", "--lockstep-pipeline", "--lockstep-period", f"{period:g}",
+                           "--lockstep-grace", "0.2", "--quiet", *mock_args],
                  ["--repeat", str(n), "--rate", f"{rate:g}", *companion_args], log_dir=log_dir, during=watch,
                  timeout=max(600.0, sim_seconds))
     done.set()
