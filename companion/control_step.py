@@ -52,6 +52,11 @@ class ControlStep:
         self.record = ControlRecord()
         self.omega_c = np.zeros(3)
         self.stats = ErrorStats()
+        # The adaptive estimates before the landing met the ground, restored at touch-down: while the
+        # ground carries the vehicle the adaptation takes the lost weight for a lighter vehicle.
+        adaptive = hasattr(controller, "estimates")
+        self._before_contact = controller.estimates() if adaptive else None
+        self._contact_free = adaptive
 
     def warm_up(self, flight: FlightSequence) -> None:
         """Compile and exercise the control path once so that the first real step does not wait for numba."""
@@ -76,6 +81,7 @@ class ControlStep:
         self.controller.reset()
         self.predictor.clear()
         self.stats = ErrorStats()
+        self._contact_free = self._before_contact is not None
 
     def due(self, t: float, kind: SetpointKind = SetpointKind.CONTROL) -> bool:
         """True if a state at autopilot time t [s] gets a step (at most ``rate``, on autopilot time;
@@ -120,7 +126,12 @@ class ControlStep:
         else:
             if kind is SetpointKind.CONTROL:
                 thrust = self._control(t, state, flight)
+                if self._contact_free and not flight.contact_suspected:
+                    self.controller.estimates(out=self._before_contact)
             else:
+                if kind is SetpointKind.CUT and self._contact_free:
+                    self.controller.restore(self._before_contact)
+                    self._contact_free = False
                 omega_c[:] = 0.0
                 thrust = self.last_thrust * flight.cut_fraction(t) if kind is SetpointKind.CUT else 0.0
             sent = self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]),

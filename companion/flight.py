@@ -200,6 +200,7 @@ class FlightSequence:
         self._crawl_thrust = math.nan
         self._thrust_avg = math.nan
         self._last_crawl_t = math.nan
+        self.contact_suspected = False  # crawling, and the vehicle no longer follows: the ground may carry it
         self.false_contacts = 0
         self.thrust = math.nan          # normalised thrust commanded last (set by the control loop)
 
@@ -352,6 +353,7 @@ class FlightSequence:
         self._contact_since = None
         self._crawl_anchored = False
         self._crawl_thrust = self._thrust_avg = self._last_crawl_t = math.nan
+        self.contact_suspected = False
         if self.phase != Phase.LANDING:
             self._set_phase(Phase.LANDING, actions, "landing")
 
@@ -590,7 +592,9 @@ class FlightSequence:
         self._last_crawl_t = t
         if ref.position[2] < self.ground_z - fl.land_crawl_height - 1e-6:    # not crawling yet
             self._contact_since = None
+            self.contact_suspected = False
             return False
+        self.contact_suspected = lag >= 0.5 * fl.touchdown_lag
         unloaded = (math.isfinite(self._crawl_thrust) and math.isfinite(self._thrust_avg)
                     and self._thrust_avg <= fl.touchdown_thrust * self._crawl_thrust)
         if lag >= fl.touchdown_lag and unloaded:

@@ -452,6 +452,20 @@ class MsmcController:
         """Estimated torque bias [N m], body FRD."""
         return self._estimates[E_TAU:E_TAU + 3].copy()
 
+    def estimates(self, out: np.ndarray | None = None) -> np.ndarray:
+        """A copy of every adaptive estimate (m_hat, xi_hat, d_hat, kv_hat, tau_hat), for ``restore``
+        (into ``out`` if given)."""
+        if out is None:
+            return self._estimates.copy()
+        out[:] = self._estimates
+        return out
+
+    def restore(self, estimates: np.ndarray) -> None:
+        """Go back to estimates taken with ``estimates()``; the next step integrates from there afresh."""
+        self._estimates[:] = estimates
+        self._t_prev = None
+        self._rates[:] = 0.0
+
     def reset(self, m_hat: float | None = None, xi_hat=None, d_hat=None, kv_hat: float | None = None) -> None:
         """Restart the estimates (default: the configured initial values; d_hat and tau_hat zero)."""
         c = self.config

@@ -79,6 +79,9 @@ def test_paper_mission_with_parameter_error(tmp_path, companion_toml):
         e = c["err_norm"][c["phase_name"] == phase]
         assert printed[phase][0] == pytest.approx(np.sqrt(np.mean(e * e)), abs=1e-4)
         assert printed[phase][1] == pytest.approx(np.max(e), abs=1e-4)
+    # The summary's m_hat is the flight's estimate of the 1 kg vehicle (started at 0.8): what the adaptation
+    # made of the ground carrying the weight in the last of the landing (about 0.7 kg) is undone at touch-down.
+    assert abs(float(re.search(r"m_hat final ([\d.]+) kg", flight.stdout).group(1)) - 1.0) < 0.1
     # Thrust in the log is what was sent.
     assert np.allclose([m.thrust for m in sent], c["thrust"], atol=1e-6)
 

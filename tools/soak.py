@@ -21,8 +21,10 @@ same flight, and any change is the companion's.
 
 Found with it: the adaptation runs on while the ground carries the vehicle at the end of the landing
 (the crawl below the estimated ground, until contact is detected), so m_hat falls from 1.00 to about
-0.74 kg there, and the next mission of the same process takes off with it; from the second mission
-on every mission is then the same flight again. The "steady state" lines compare with the second.
+0.74 kg there. The next mission of the same process used to take off with it; now every mission
+starts from the configured estimates (``ControlStep.new_flight``), and the estimates from before the
+contact are restored at touch-down. The m_hat recorded per mission here is the last control step's,
+from before that restore. The "steady state" lines compare with the second mission.
 """
 
 from __future__ import annotations
