@@ -43,6 +43,10 @@ ID = mio.MSG_IDS
 CMD_ARM, CMD_SET_MODE, CMD_LAND, CMD_TAKEOFF, CMD_RTL = 400, 176, 21, 22, 20
 CMD_SET_INTERVAL, CMD_GET_INTERVAL, CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES = 511, 510, 512, 520
 LANDED_NAMES = {1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+# Telemetry that needs only the estimate's position, velocity, attitude and rate from the snapshot.
+LEAN_TELEMETRY = frozenset(ID[name] for name in (
+    "ODOMETRY", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "HEARTBEAT", "EXTENDED_SYS_STATE", "SYS_STATUS",
+    "ATTITUDE_TARGET", "BATTERY_STATUS"))
 
 
 @dataclass
@@ -177,21 +181,23 @@ class MockServer:
             self.log(f"LANDED_STATE {LANDED_NAMES[fs.landed_state]}")
         self._last_report = state
 
-    def _snapshot(self) -> Telemetry:
-        """PX4's estimate (the estimator's latest step) and the IMU with SIH's noise."""
+    def _snapshot(self, full: bool = True) -> Telemetry:
+        """PX4's estimate (the estimator's latest step); ``full``: also the Euler angles, the geodetic
+        position and the IMU with SIH's noise (``LEAN_TELEMETRY`` messages need none of them)."""
         tm, x, est = self.telemetry, self.x, self.x_est
-        r = mrp_to_dcm(x[7:10])
-        accel_ned = (x[4:7] - self.prev_vel) / TICK
-        accel_ned[2] -= self.vehicle.body.gravity
-        tm.accel_body = r.T @ accel_ned + self.estimator.accel_noise
-        tm.gyro_raw = self.estimator.raw_gyro.copy()
-        tm.mag_body = r.T @ MAG_NED
         tm.omega = est[10:13].copy()
         tm.pos = est[1:4].copy()
         tm.vel = est[4:7].copy()
         tm.q = mrp_to_quat(est[7:10])
-        tm.euler = quat_to_euler(tm.q)
-        tm.geodetic = self._geodetic(tm.pos)
+        if full:
+            r = mrp_to_dcm(x[7:10])
+            accel_ned = (x[4:7] - self.prev_vel) / TICK
+            accel_ned[2] -= self.vehicle.body.gravity
+            tm.accel_body = r.T @ accel_ned + self.estimator.accel_noise
+            tm.gyro_raw = self.estimator.raw_gyro.copy()
+            tm.mag_body = r.T @ MAG_NED
+            tm.euler = quat_to_euler(tm.q)
+            tm.geodetic = self._geodetic(tm.pos)
         return tm
 
     def _range_distance(self) -> float:
@@ -310,15 +316,16 @@ class MockServer:
         return True
 
     def _emit_telemetry(self) -> None:
-        tm = None
+        tm, full = None, False
         for link in self.links:
             if link.silent:
                 continue
             due = self.streams[link.name].due(self.t)
             if not due:
                 continue
-            if tm is None:
-                tm = self._snapshot()
+            if tm is None or (not full and not LEAN_TELEMETRY.issuperset(due)):
+                full = not LEAN_TELEMETRY.issuperset(due)
+                tm = self._snapshot(full)
             for mid in due:
                 self._send_message(link, mid, tm)
 
