@@ -578,7 +578,7 @@ class MockServer:
                 readable = self.wait(0.0 if now < spin_until else deadline - now)
             if lag:
                 self._hold_setpoints(hold_from_ms, trailing=wait and not answered)
-                self.poll_input()
+                self.poll_input([] if wait and answered else None)      # hand over what the new limit allows
             elif not wait:
                 self.poll_input()
                 received = sum(link.setpoints_received for link in self.links)

@@ -37,28 +37,38 @@ HEARTBEAT_ID = MSG_IDS["HEARTBEAT"]
 MAX_RATE_HZ = 1000.0
 
 
+def _us(t: float) -> int:
+    return int(round(t * 1e6))
+
+
 class Streams:
-    """Intervals and next due times of one link's streams (message id -> seconds)."""
+    """Intervals [s] and next due times of one link's streams (message id -> value).
+
+    Due times are kept in whole microseconds, as PX4 keeps its intervals: a time summed up from float
+    intervals drifts (after 36 simulated minutes at 100 Hz it had drifted past a tick, and a stream
+    meant for the period boundary went out one tick later from then on)."""
 
     def __init__(self, mode: str, now: float = 0.0):
         self.defaults = {MSG_IDS[n]: 1.0 / hz for n, hz in MODE_RATES[mode].items()}
         self.defaults[HEARTBEAT_ID] = 1.0
         self.intervals: dict[int, float] = dict(self.defaults)
-        self.next_due: dict[int, float] = {mid: now for mid in self.intervals}
-        self.earliest = now
+        self._step_us = {mid: max(_us(interval), 1) for mid, interval in self.intervals.items()}
+        self.next_due: dict[int, int] = {mid: _us(now) for mid in self.intervals}
+        self.earliest = _us(now)
 
     def due(self, now: float) -> list[int]:
-        """Message ids due at ``now``; schedules their next emission."""
-        if now + 1e-9 < self.earliest:
+        """Message ids due at ``now`` [s]; schedules their next emission."""
+        now_us = _us(now)
+        if now_us < self.earliest:
             return []
         out = []
         for mid, t in self.next_due.items():
-            if now + 1e-9 >= t:
+            if now_us >= t:
                 out.append(mid)
-                interval = self.intervals[mid]
-                t += interval
-                if t < now:
-                    t = now + interval
+                step = self._step_us[mid]
+                t += step
+                if t < now_us:
+                    t = now_us + step
                 self.next_due[mid] = t
         self.earliest = min(self.next_due.values(), default=math.inf)
         return out
@@ -68,23 +78,28 @@ class Streams:
         if msg_id == HEARTBEAT_ID or msg_id not in STREAMABLE:
             return False
         if interval_us < 0:
-            self.intervals.pop(msg_id, None)
-            self.next_due.pop(msg_id, None)
+            self._stop(msg_id)
         else:
             if interval_us == 0:
                 if msg_id not in self.defaults:
-                    self.intervals.pop(msg_id, None)
-                    self.next_due.pop(msg_id, None)
+                    self._stop(msg_id)
                     self.earliest = min(self.next_due.values(), default=math.inf)
                     return True
                 interval = self.defaults[msg_id]
             else:
                 interval = max(interval_us * 1e-6, 1.0 / MAX_RATE_HZ)
             self.intervals[msg_id] = interval
-            self.next_due[msg_id] = now + interval if msg_id not in self.next_due else min(
-                self.next_due[msg_id], now + interval)
+            self._step_us[msg_id] = step = max(_us(interval), 1)
+            now_us = _us(now)
+            self.next_due[msg_id] = now_us + step if msg_id not in self.next_due else min(
+                self.next_due[msg_id], now_us + step)
         self.earliest = min(self.next_due.values(), default=math.inf)
         return True
+
+    def _stop(self, msg_id: int) -> None:
+        self.intervals.pop(msg_id, None)
+        self._step_us.pop(msg_id, None)
+        self.next_due.pop(msg_id, None)
 
     def interval_us(self, msg_id: int) -> int:
         """MESSAGE_INTERVAL value: interval [us], -1 if not streaming."""

@@ -204,3 +204,20 @@ def test_fast_encoders_frame_as_pymavlink_does():
         assert msgs[0].get_type() != "BAD_DATA" and data[4] == seq
         again.seq = seq
         assert msgs[0].pack(again) == data, msgs[0].get_type()
+
+
+def test_a_stream_keeps_its_period_for_hours_of_ticks():
+    """A 100 Hz stream on the mock's 2 ms ticks goes out at every fifth tick for 3 simulated hours: due times
+    summed up from float intervals drifted past a tick after 36 minutes (the stream one tick late from then
+    on, which in lockstep delays every answer by a tick)."""
+    from sitl_mock.mavlink_io import MSG_IDS
+    from sitl_mock.streams import Streams
+
+    odometry = MSG_IDS["ODOMETRY"]
+    streams = Streams("onboard")
+    for mid in list(streams.intervals):
+        streams.set_interval(mid, -1, 0.0)
+    assert streams.set_interval(odometry, 10000, 0.0)
+    ticks = int(3 * 3600 / 0.002)
+    late = [k for k in range(5, ticks, 5) if odometry not in streams.due(k * 0.002)]
+    assert late == []
