@@ -11,12 +11,11 @@ import socket
 import sys
 from pathlib import Path
 
-from companion.console import EXIT_USAGE, Parser, number, run, writable_dir
+from companion.console import EXIT_USAGE, Parser, baud_rate, number, run, writable_dir
 
 
 _rate = number(1.0, 250.0, float, "Hz")
 _id = number(1, 255, int)
-_baud = number(50, 10_000_000, int, "bit/s")
 _repeat = number(1, 100_000, int, "missions")
 
 
@@ -49,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", required=True, metavar="URL",
                    help="pymavlink connection string: udp:HOST:PORT (listen), udpin:, udpout:, tcp:HOST:PORT, "
                         "or a serial device (/dev/ttyACM0, with --baud)")
-    p.add_argument("--baud", type=_baud, default=57600, help="serial baud rate (default 57600)")
+    p.add_argument("--baud", type=baud_rate, default=57600, help="serial baud rate (default 57600)")
     p.add_argument("--mission", default="paper_takeoff_hover_land", metavar="FILE",
                    help="mission TOML file or name in config/missions (default: the paper's take-off, hover, landing)")
     p.add_argument("--config", default=None, metavar="FILE",

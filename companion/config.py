@@ -187,6 +187,8 @@ def replace(obj, where: str, **changes):
 
 def read_toml(path: str | Path) -> dict:
     """Parse a TOML file; a missing or malformed file raises a one-line ConfigError."""
+    if not str(path).strip():
+        raise ConfigError("empty path, expected a TOML file")
     path = Path(path)
     try:
         with path.open("rb") as fh:
@@ -223,6 +225,8 @@ def resolve(name_or_path: str | Path, folder: str) -> Path:
 
     A bare name that is not shipped raises a ConfigError listing the names that are.
     """
+    if not str(name_or_path).strip():
+        raise ConfigError(f"empty name, expected a {folder.rstrip('s')} name or a TOML file")
     path = Path(name_or_path)
     try:
         if path.suffix == ".toml" or path.exists() or len(path.parts) > 1:

@@ -40,6 +40,9 @@ def number(lo: float, hi: float, kind=float, unit: str = ""):
     return parse
 
 
+baud_rate = number(50, 10_000_000, int, "bit/s")      # a serial link's --baud
+
+
 def one_line(text: str) -> str:
     return " ".join(str(text).split())
 

@@ -21,6 +21,8 @@ import sys
 import threading
 import time
 
+from companion.console import baud_rate
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
 AUTOSAVE_WAIT_S = 2.5
@@ -56,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--connect", required=True, metavar="URL", help="pymavlink connection string of the "
                        "bridge's own PX4 link: /dev/ttyUSB1, or udpin:HOST:PORT on the port PX4 sends that "
                        "link to (PX4 answers only a UDP link's first sender)")
-        s.add_argument("--baud", type=int, default=921600, help="serial baud rate (default 921600)")
+        s.add_argument("--baud", type=baud_rate, default=921600, help="serial baud rate (default 921600)")
         s.add_argument("--config", default=None, metavar="FILE", help="mocap TOML (default config/mocap.toml)")
         s.add_argument("--sysid", type=_sysid, default=None, help="the vehicle's system id (default: from its "
                        "heartbeat)")

@@ -160,8 +160,8 @@ def load_settings(path: str | Path | None = None,
     it; what an [msmc] overlay in ``path`` then breaks is the overlay's. The MSMC's thrust limit
     (``[msmc] thrust_max``) is the thrust model's unless the overlay sets it.
     """
+    table = config.read_toml(path if path is not None else DEFAULT_PATH)
     path = Path(path) if path is not None else DEFAULT_PATH
-    table = config.read_toml(path)
     overlay = table.pop("msmc", {})
     if not isinstance(overlay, dict):
         raise ConfigError(f"{path}: msmc: expected a table, got {overlay!r}")

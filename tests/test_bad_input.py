@@ -152,6 +152,26 @@ def test_an_empty_log_dir_is_refused(tmp_path):
     assert not list(tmp_path.glob("*.tlog"))
 
 
+def test_empty_file_and_preset_names_are_refused_by_name_not_taken_for_the_folder():
+    """An empty --config, --vehicle or --mission was read as the current folder ('.')."""
+    with pytest.raises(ConfigError, match="^empty path"):
+        load_settings("")
+    with pytest.raises(ConfigError, match="^empty name, expected a vehicle name"):
+        load_vehicle("")
+    with pytest.raises(ConfigError, match="^empty name, expected a mission name"):
+        load_mission(" ")
+
+
+@pytest.mark.parametrize("program", [["companion.cli", "--connect", "/dev/ttyS0"],
+                                     ["companion.mocap_cli", "run", "--connect", "/dev/ttyS0",
+                                      "--source", "udp:127.0.0.1:5005"]])
+def test_a_baud_rate_out_of_range_is_one_line(tmp_path, program):
+    proc = subprocess.run([sys.executable, "-m", *program, "--baud", "-5"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert "--baud: must be in [50, 1e+07] bit/s, got '-5'" in proc.stderr
+
+
 def test_a_live_stream_that_cannot_send_says_so_once_and_stops():
     from companion.flightlog import ControlRecord
     from companion.live import LiveStream
