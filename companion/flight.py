@@ -25,7 +25,7 @@ from enum import Enum, StrEnum
 import numpy as np
 
 from companion.mission import Mission
-from companion.mrp import mrp_to_dcm, yaw_of_dcm
+from companion.mrp import mrp_tilt_cos, mrp_to_dcm, yaw_of_dcm
 from companion.px4 import Mode, mavlink2
 from companion.settings import CompanionConfig
 from companion.state import Reference, VehicleState
@@ -533,7 +533,7 @@ class FlightSequence:
             self.reason = "geofence"
             self._controlled_landing(actions)
             return
-        tilt = math.degrees(math.acos(min(1.0, max(-1.0, float(mrp_to_dcm(state.sigma)[2, 2])))))
+        tilt = math.degrees(math.acos(min(1.0, max(-1.0, mrp_tilt_cos(state.sigma)))))
         if tilt > cfg.limits.tilt_abort_deg:
             self._abort_to_px4(Mode.LAND, f"tilt {tilt:.0f} deg above the limit {cfg.limits.tilt_abort_deg:g}",
                                now, actions, wait_disarm=True)

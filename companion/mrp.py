@@ -286,6 +286,14 @@ def tilt_of_dcm(r):
     return np.arccos(min(1.0, max(-1.0, r[2, 2])))
 
 
+def mrp_tilt_cos(sigma) -> float:
+    """``mrp_to_dcm(sigma)[2, 2]`` without the matrix: the cosine of the angle between the body z axis
+    and NED down (the control loops' tilt checks)."""
+    x, y, z = sigma.tolist()
+    s2 = x * x + y * y + z * z
+    return 1.0 - 8.0 * (x * x + y * y) / ((1.0 + s2) * (1.0 + s2))
+
+
 @njit(cache=True)
 def mrp_integrate(sigma, omega, dt):
     """Attitude after turning at constant body rate omega [rad/s] for dt [s] (exact exponential map)."""

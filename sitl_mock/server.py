@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion import mrp
-from companion.mrp import mrp_to_dcm, mrp_to_quat, quat_to_euler
+from companion.mrp import mrp_tilt_cos, mrp_to_dcm, mrp_to_quat, quat_to_euler
 from sitl_mock import control
 from sitl_mock import flight_stack as fsm
 from sitl_mock import mavlink_io as mio
@@ -202,7 +202,7 @@ class MockServer:
 
     def _range_distance(self) -> float:
         """SIH's downward range finder [m]: height over the ground along the body z axis (-1: no reading)."""
-        tilt_cos = mrp_to_dcm(self.x[7:10])[2, 2]
+        tilt_cos = mrp_tilt_cos(self.x[7:10])
         height = self.vehicle.ground_height - self.x[3]
         distance = height / tilt_cos if tilt_cos > 0.1 else -1.0
         return distance if 0.0 <= distance <= DISTANCE_SENSOR_MAX else math.nan

@@ -143,3 +143,11 @@ def test_eq_30_needs_a_factor_two():
         assert abs(np.sin(alpha / 2)) == pytest.approx(2 * n / (1 + n * n), abs=1e-9)
         if n > 1e-3:                                           # the printed (30) is off by that factor two
             assert abs(np.sin(alpha / 2)) != pytest.approx(n / (1 + n * n), rel=0.1)
+
+
+def test_tilt_cosine_is_the_rotation_matrix_entry():
+    rng = np.random.default_rng(7)
+    for sigma in rng.uniform(-1.0, 1.0, (200, 3)):
+        assert mrp.mrp_tilt_cos(sigma) == pytest.approx(mrp.mrp_to_dcm(sigma)[2, 2], abs=1e-14)
+    assert mrp.mrp_tilt_cos(np.zeros(3)) == 1.0
+    assert mrp.mrp_tilt_cos(np.array([1.0, 0.0, 0.0])) == pytest.approx(-1.0)      # upside down
