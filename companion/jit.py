@@ -61,6 +61,7 @@ _AOT, _TABLES = _load_ahead_of_time()
 AHEAD_OF_TIME = _AOT is not None
 _BUILDING = False                  # set by the build: every kernel is a numba dispatcher, recorded
 _REGISTRY: list = []               # (module, qualname, dispatcher) while building
+INLINED: set = set()               # with the build: code of kernels compiled only into other kernels
 
 
 def _reject(name: str, args: tuple):
@@ -109,6 +110,7 @@ def njit(*args, **kwargs):
         if _AOT is not None:
             variants = _TABLES.VARIANTS.get(f"{fn.__module__}:{fn.__qualname__}", [])
             if not variants:
+                INLINED.add(fn.__code__)
                 return fn                    # only ever called from other kernels (compiled into them)
             exports = [getattr(_AOT, export_name(fn.__module__, fn.__qualname__, i)) for i in range(len(variants))]
             return _guarded(fn, variants, exports)
@@ -152,6 +154,7 @@ def _exercise() -> None:
             x = plant.initial_state((0.0, 0.0, -1.0))
             u = np.full(4, 0.5)
             plant.step(x, u, 1e-3), plant.acceleration(x, u), plant.disturbance.at(1.0), plant.wrench(x)
+            plant.motor_step(x[13:17], u, 0.004)
             control.mix(0.5, np.zeros(3))
             for controller in ("msmc", "cascade", "geometric"):
                 inprocess.fly(mission, make_controller(controller, vehicle=vehicle, mass=0.8 * vehicle.body.mass),

@@ -81,3 +81,44 @@ def test_a_call_the_build_has_no_types_for_is_refused():
     for bad in (np.array([1, 2, 3]), np.eye(3), [0.1, 0.2, 0.3]):
         with pytest.raises(TypeError, match="ahead of time"):
             mrp.cross(bad, good)
+
+
+PYTHON_CALLS = """
+import sys
+import numpy as np
+from companion import jit
+from companion.controllers import make_controller
+from companion.mission import load_mission
+from sitl_mock.disturbance import Disturbance
+from sitl_mock.inprocess import fly
+from sitl_mock.plant import Plant
+from sitl_mock.server import MockServer, Options
+from sitl_mock.flight_stack import Mode
+from sitl_mock.vehicle import load_vehicle
+server = MockServer(Options(lockstep=True, quiet=True, gcs_port=0, onboard_port=0, display_port=0))
+vehicle = load_vehicle("default")
+ran = set()
+def seen(frame, event, arg):
+    if event == "call" and frame.f_code in jit.INLINED:
+        ran.add(frame.f_code.co_qualname)
+sys.setprofile(seen)
+server.fs.command_mode(0.0, Mode.POSCTL)
+for _ in range(50):
+    server.tick()
+for name in ("msmc", "cascade", "geometric"):
+    fly(load_mission("circle"), make_controller(name, vehicle=vehicle, mass=0.8), Plant(vehicle, Disturbance("paper")),
+        duration=0.2)
+sys.setprofile(None)
+server.close()
+print(sorted(ran))
+"""
+
+
+@needs_build
+def test_every_kernel_called_from_python_runs_compiled():
+    """A kernel the build records no call for is compiled only into other kernels; called from Python it
+    runs as plain Python (the mock's motor lag did, at 250 Hz, until the build exercised it)."""
+    done = subprocess.run([sys.executable, "-c", PYTHON_CALLS], cwd=REPO, capture_output=True, text=True,
+                          timeout=600, env=dict(os.environ, MSMC_JIT="0"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "[]"
