@@ -95,6 +95,12 @@ from sitl_mock.plant import Plant
 from sitl_mock.server import MockServer, Options
 from sitl_mock.flight_stack import Mode
 from sitl_mock.vehicle import load_vehicle
+from companion.controllers import companion_controller
+from companion.control_step import ControlStep
+from companion.flight import FlightSequence
+from companion.settings import load_settings
+from companion.system import AutopilotStatus, TimeSync
+cfg, gains = load_settings()
 server = MockServer(Options(lockstep=True, quiet=True, gcs_port=0, onboard_port=0, display_port=0))
 vehicle = load_vehicle("default")
 ran = set()
@@ -108,6 +114,8 @@ for _ in range(50):
 for name in ("msmc", "cascade", "geometric"):
     fly(load_mission("circle"), make_controller(name, vehicle=vehicle, mass=0.8), Plant(vehicle, Disturbance("paper")),
         duration=0.2)
+    step = ControlStep(companion_controller(name, gains), cfg, 100.0, TimeSync())
+    step.warm_up(FlightSequence(load_mission("circle"), cfg, AutopilotStatus()))
 sys.setprofile(None)
 server.close()
 print(sorted(ran))
@@ -117,7 +125,8 @@ print(sorted(ran))
 @needs_build
 def test_every_kernel_called_from_python_runs_compiled():
     """A kernel the build records no call for is compiled only into other kernels; called from Python it
-    runs as plain Python (the mock's motor lag did, at 250 Hz, until the build exercised it)."""
+    runs as plain Python (the mock's motor lag did, at 250 Hz, until the build exercised it). The mock's
+    ticks, the in-process flights and the companion's control step are watched."""
     done = subprocess.run([sys.executable, "-c", PYTHON_CALLS], cwd=REPO, capture_output=True, text=True,
                           timeout=600, env=dict(os.environ, MSMC_JIT="0"))
     assert done.returncode == 0, done.stderr[-2000:]
