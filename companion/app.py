@@ -392,6 +392,7 @@ class Companion:
         self.link.wait(timeout)
         now = time.monotonic()
         for msg in self.link.receive():
+            now = time.monotonic()          # when this message was read: a control step may precede it
             if self.router.route(msg, now):
                 self._on_fresh_state(time.perf_counter(), time.monotonic())
         self._maybe_fall_back_telemetry(now)

@@ -141,13 +141,14 @@ class Px4Sitl:
         return path.read_text(errors="replace") if path.exists() else ""
 
     def running(self) -> bool:
+        """True while this instance's PX4 runs (a process that took over its pid since does not count)."""
         if not self.pid:
             return False
         try:
-            os.kill(self.pid, 0)
+            cmdline = Path(f"/proc/{self.pid}/cmdline").read_bytes().split(b"\0")
         except OSError:
             return False
-        return True
+        return str(self.workdir).encode() in cmdline
 
     def stop(self) -> None:
         """Stop PX4 (SIGTERM, then SIGKILL) and release the instance; the workdir stays."""
@@ -157,10 +158,13 @@ class Px4Sitl:
             self._lock = None
 
     def _kill(self) -> None:
-        if self.pid:
+        """Stop this instance's PX4 if it still runs. A PX4 killed earlier (a test's SIGKILL) may have left
+        its pid to another process by now: the machine recycles pids (32768), and on the busy test machine
+        a stop by a stale pid once ended another worker's PX4 mid-flight."""
+        if self.pid and self.running():
             subprocess.run([str(self.script), "stop", str(self.pid)], check=False,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            self.pid = 0
+        self.pid = 0
 
     def restart(self, timeout: float = 60.0) -> None:
         """Reboot: stop PX4 and boot it again in the same workdir and instance, which stays reserved.
