@@ -386,15 +386,23 @@ class Companion:
         return int(self.flight.exit_code)
 
     def _pass(self, timeout: float) -> None:
-        """Wait for data, decode everything waiting, and step the controller on each fresh state as it comes
-        (a state is answered before the next datagram is read: every telemetry sample gets its setpoint,
-        in order; the step's rate limit still holds)."""
+        """Wait for data, decode everything waiting, and step the controller: on the newest state while the
+        autopilot's clock runs in real time (a state that waited behind a newer one is stale), else on each
+        fresh state as it comes, before the next datagram is read (lockstep and speed factors: the
+        simulation waits for the answer to every frame). The step's rate limit holds either way."""
         self.link.wait(timeout)
         now = time.monotonic()
+        newest_only = self.timesync.realtime
+        arrival = None
         for msg in self.link.receive():
             now = time.monotonic()          # when this message was read: a control step may precede it
             if self.router.route(msg, now):
-                self._on_fresh_state(time.perf_counter(), time.monotonic())
+                if newest_only:
+                    arrival = time.perf_counter()
+                else:
+                    self._on_fresh_state(time.perf_counter(), time.monotonic())
+        if arrival is not None:
+            self._on_fresh_state(arrival, time.monotonic())
         self._maybe_fall_back_telemetry(now)
         self.commands.poll(now)
         self._collect_results(now)
