@@ -6,9 +6,11 @@ every kernel of companion/ and sitl_mock/, with the argument types both programs
 with, into the extension module ``companion/_kernels``), a decorated function is that
 module's compiled export and numba is never imported: a process starts in a few hundred
 milliseconds instead of spending about one second on numba's import and the loading of its
-cache. The build is used only while it matches the sources: it records the SHA-256 of every
-file that defines kernels, and if any of them changed, or a new file defines kernels, every
-kernel falls back to numba's JIT (``MSMC_JIT=1`` forces that too).
+cache. The build is used only while it matches the sources and the CPU: it records the SHA-256 of
+every file that defines kernels and of the CPU's feature flags (it is compiled for the host CPU),
+and if any of them changed, or a new file defines kernels, every kernel falls back to numba's JIT
+(``MSMC_JIT=1`` forces that too). A wheel built from a checkout with a current build carries it
+(``setup.py``).
 
 In JIT mode a function is ``numba.njit(cache=True)``; the first run of a fresh checkout
 compiles (about 20 s) and caches in ``__pycache__``.
@@ -16,9 +18,11 @@ compiles (about 20 s) and caches in ``__pycache__``.
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import os
 import sys
+import sysconfig
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,20 +43,44 @@ def kernel_files() -> dict[str, str]:
     return out
 
 
+def host_cpu() -> str:
+    """SHA-256 of this CPU's feature flags (/proc/cpuinfo); "" where the system does not list them."""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith(("flags", "Features")):
+                    return hashlib.sha256(line.split(":", 1)[1].strip().encode()).hexdigest()
+    except OSError:
+        pass
+    return ""
+
+
+def current_build(package_dir: Path | None = None) -> Path | None:
+    """The compiled kernels' file in ``package_dir`` (default: this package's folder) if its tables match
+    the sources and this CPU, else None; reads the tables as text (neither is imported)."""
+    package_dir = package_dir or Path(__file__).resolve().parent
+    module = package_dir / (MODULE.rsplit(".", 1)[1] + sysconfig.get_config_var("EXT_SUFFIX"))
+    try:
+        tree = ast.parse((package_dir / (TABLES.rsplit(".", 1)[1] + ".py")).read_text())
+        tables = {node.targets[0].id: ast.literal_eval(node.value) for node in tree.body
+                  if isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name)}
+    except (OSError, SyntaxError, ValueError):
+        return None
+    current = tables.get("SOURCES") == kernel_files() and tables.get("CPU") == host_cpu()
+    return module if current and module.is_file() else None
+
+
 def export_name(module: str, qualname: str, index: int) -> str:
     return f"{module.replace('.', '_')}__{qualname.replace('.', '_')}__{index}"
 
 
 def _load_ahead_of_time():
-    """(compiled module, its tables) if a build matches the sources, else (None, None)."""
-    if os.environ.get("MSMC_JIT") == "1":
+    """(compiled module, its tables) if a build matches the sources and the CPU, else (None, None)."""
+    if os.environ.get("MSMC_JIT") == "1" or current_build() is None:
         return None, None
     import importlib
     try:
-        tables = importlib.import_module(TABLES)
-        if tables.SOURCES != kernel_files():
-            return None, None
-        return importlib.import_module(MODULE), tables
+        return importlib.import_module(MODULE), importlib.import_module(TABLES)
     except (ImportError, AttributeError, OSError):
         return None, None
 
@@ -199,7 +227,7 @@ def build(out_dir: Path | None = None) -> Path:
     # The tables the loader reads, beside the compiled module.
     tables = out_dir / (TABLES.rsplit(".", 1)[1] + ".py")
     tables.write_text("# Written by `python -m companion.jit build`; read by companion.jit.\n"
-                      f"SOURCES = {kernel_files()!r}\nVARIANTS = {variants!r}\n")
+                      f"SOURCES = {kernel_files()!r}\nCPU = {host_cpu()!r}\nVARIANTS = {variants!r}\n")
     return out_dir
 
 

@@ -72,6 +72,20 @@ def test_ahead_of_time_flights_match_the_jit_and_never_import_numba():
 
 
 @needs_build
+def test_a_build_counts_only_for_its_sources_and_cpu(tmp_path):
+    module = jit.current_build()
+    tables = (module.parent / "_kernels_tables.py").read_text()
+    (tmp_path / module.name).write_bytes(b"")
+    (tmp_path / "_kernels_tables.py").write_text(tables)
+    assert jit.current_build(tmp_path) == tmp_path / module.name
+    cpu = jit.host_cpu()
+    assert len(cpu) == 64 and f"CPU = {cpu!r}" in tables
+    for changed in (tables.replace(cpu, "0" * 64), tables.replace("companion/mrp.py': '", "companion/mrp.py': '0")):
+        (tmp_path / "_kernels_tables.py").write_text(changed)
+        assert jit.current_build(tmp_path) is None
+
+
+@needs_build
 def test_a_call_the_build_has_no_types_for_is_refused():
     from companion import mrp
     good = np.array([0.1, 0.2, 0.3])

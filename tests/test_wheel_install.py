@@ -1,6 +1,7 @@
 """The package works outside the checkout: a wheel built from the checkout with no network, installed
 (not editable) into a fresh venv, flies its shipped missions, vehicles and configs from package data,
-and its entry points run from a folder that is not the checkout."""
+and its entry points run from a folder that is not the checkout. It carries the kernels built ahead of
+time when the checkout has a current build of them."""
 
 from __future__ import annotations
 
@@ -44,11 +45,11 @@ def fresh_venv(tmp_path_factory):
     (purelib / "_test_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     work = tmp / "elsewhere"
     work.mkdir()
-    return venv, work
+    return venv, work, wheel
 
 
 def test_the_installed_package_is_not_the_checkout(fresh_venv):
-    venv, work = fresh_venv
+    venv, work, wheel = fresh_venv
     out = sh(venv / "bin" / "python", "-c", "import companion, companion.config as c, sitl_mock; "
              "print(companion.__file__); print(c.CONFIG_DIR); print(sitl_mock.__file__)", cwd=work).stdout.split()
     site = str(venv)
@@ -59,8 +60,19 @@ def test_the_installed_package_is_not_the_checkout(fresh_venv):
     assert (shipped / "companion.toml").is_file() and (shipped / "companion_mocap.toml").is_file()
 
 
+def test_the_wheel_carries_the_checkouts_current_kernels(fresh_venv):
+    from companion import jit
+
+    venv, work, wheel = fresh_venv
+    built = jit.current_build() is not None
+    installed = sh(venv / "bin" / "python", "-c", "import sys, companion.jit as j; "
+                   "print(j.AHEAD_OF_TIME, 'numba' in sys.modules)", cwd=work).stdout.split()
+    assert installed == [str(built), "False" if built else "True"]
+    assert wheel.name.endswith("-none-any.whl") != built, wheel.name     # a platform wheel with them
+
+
 def test_entry_points_fly_and_convert_from_package_data(fresh_venv):
-    venv, work = fresh_venv
+    venv, work, wheel = fresh_venv
     bin_ = venv / "bin"
     for name in ("companion", "sitl-mock", "companion-log2csv", "companion-plot", "companion-simulate",
                  "companion-compare", "companion-demo", "companion-fly-mock", "companion-bench", "sitl-mock-bench"):
@@ -70,7 +82,8 @@ def test_entry_points_fly_and_convert_from_package_data(fresh_venv):
     figures = json.loads(sim.stdout)
     assert figures["sim_time_s"] == pytest.approx(2.0) and figures["max_pos_err_m"] < 0.5   # compare.py's failure bound
     # The companion, with its default config from package data, checks a mock that is also installed.
-    # A first mock run compiles the mock's kernels into the fresh install (its links stay quiet meanwhile).
+    # From a pure wheel, a first mock run compiles the mock's kernels into the fresh install (its links
+    # stay quiet meanwhile).
     sh(bin_ / "sitl-mock", "--duration", "0", "--quiet", "--gcs-port", "0", "--onboard-port", "0", cwd=work)
     ports = work / "ports.json"
     mock = subprocess.Popen([bin_ / "sitl-mock", "--speed", "2", "--quiet", "--gcs-port", "0", "--onboard-port", "0",

@@ -1,0 +1,46 @@
+"""The wheel carries the kernels built ahead of time (``make setup`` runs ``python -m companion.jit ensure``)
+when the checkout holds a build that matches its sources and this machine's CPU; it is then a platform
+wheel for this machine. Without such a build it is a pure wheel, and numba's JIT compiles the kernels on
+first use. Everything else is declared in pyproject.toml."""
+
+import importlib.util
+import os
+from pathlib import Path
+
+from setuptools import setup
+from setuptools.command.build_py import build_py
+from setuptools.dist import Distribution
+
+
+def _current_kernels() -> Path | None:
+    """companion.jit.current_build() of this checkout, with companion.jit loaded from its file alone."""
+    spec = importlib.util.spec_from_file_location("_msmc_jit", Path(__file__).resolve().parent / "companion" / "jit.py")
+    jit = importlib.util.module_from_spec(spec)
+    previous = os.environ.get("MSMC_JIT")
+    os.environ["MSMC_JIT"] = "1"              # load no build while only checking one
+    try:
+        spec.loader.exec_module(jit)
+    finally:
+        if previous is None:
+            del os.environ["MSMC_JIT"]
+        else:
+            os.environ["MSMC_JIT"] = previous
+    return jit.current_build()
+
+
+KERNELS = _current_kernels()
+
+
+class BuildPyWithKernels(build_py):
+    def run(self):
+        super().run()
+        if KERNELS is not None:
+            self.copy_file(str(KERNELS), str(Path(self.build_lib) / "companion" / KERNELS.name))
+
+
+class KernelsDistribution(Distribution):
+    def has_ext_modules(self):
+        return KERNELS is not None
+
+
+setup(cmdclass={"build_py": BuildPyWithKernels}, distclass=KernelsDistribution)
