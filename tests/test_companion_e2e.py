@@ -9,6 +9,7 @@ never wall-clock thresholds.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -22,6 +23,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 from companion.tools.fly_mock import fly  # noqa: E402
+from companion.tools.log2csv import convert  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -57,7 +59,7 @@ def test_paper_mission_with_parameter_error(tmp_path, companion_toml):
     flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "paper", *PAPER],
                  ["--config", str(companion_toml(PARAMETER_ERROR))], log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
-    c = flight.load_control(tmp_path / "csv")
+    c = flight.load_control()
     rms, mx = flight.error_after(6.0)            # the climb lasts 6 s
     assert rms < RMS_BOUND, (rms, mx)
     for event in ("connected", "streaming", "offboard", "armed", "takeoff", "mission", "landing", "landed",
@@ -78,6 +80,16 @@ def test_paper_mission_with_parameter_error(tmp_path, companion_toml):
     for phase in ("takeoff", "mission", "landing"):
         e = c["err_norm"][c["phase_name"] == phase]
         assert printed[phase][0] == pytest.approx(np.sqrt(np.mean(e * e)), abs=1e-4)
+    # log2csv's control.csv holds the same columns as the fast reader the tests use.
+    convert(flight.log_path, tmp_path / "csv")
+    rows = list(csv.DictReader((tmp_path / "csv" / "control.csv").open()))
+    assert list(rows[0]) == list(c) and len(rows) == len(c["time"])
+    for key in c:
+        column = [r[key] for r in rows]
+        if key == "phase_name":
+            assert column == c[key].tolist()
+        else:
+            np.testing.assert_array_equal([float(v) if v != "" else np.nan for v in column], c[key], err_msg=key)
         assert printed[phase][1] == pytest.approx(np.max(e), abs=1e-4)
     # The summary's m_hat is the flight's estimate of the 1 kg vehicle (started at 0.8): what the adaptation
     # made of the ground carrying the weight in the last of the landing (about 0.7 kg) is undone at touch-down.
@@ -91,7 +103,7 @@ def test_trajectories_track_within_5cm(tmp_path, companion_toml, mission):
     flight = fly(mission, ["--lockstep", *PAPER], ["--config", str(companion_toml(PARAMETER_ERROR))],
                  log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
-    flight.load_control(tmp_path / "csv")
+    flight.load_control()
     rms, mx = flight.error_after(5.0)
     assert rms < RMS_BOUND, (rms, mx)
 
@@ -118,7 +130,7 @@ def test_thrust_scale_25_percent_off(tmp_path, companion_toml):
     assert stamps == sorted(stamps)
     assert {"mission", "landing"} <= {d["phase"] for d in datagrams}
     assert all(set(d["pos"]) == {"x", "y", "z"} for d in datagrams if "pos" in d)
-    c = flight.load_control(tmp_path / "csv")
+    c = flight.load_control()
     rms, mx = flight.error_after(6.0)
     assert rms < RMS_BOUND, (rms, mx)
     # The mass estimate absorbs the scale: hover needs 0.49 normalised, i.e. m_hat ~ 25/20 kg.
@@ -130,14 +142,14 @@ def test_packet_loss_and_latency(tmp_path, companion_toml):
     paper = str(companion_toml())
     nominal = fly("paper_takeoff_hover_land", ["--lockstep", "--seed", "3", *PAPER], ["--config", paper],
                   log_dir=tmp_path / "n")
-    nominal.load_control(tmp_path / "ncsv")
+    nominal.load_control()
     # A lost frame or setpoint leaves the mock waiting for its grace; 30 ms is 30 times the companion's
     # step, so a busy machine does not make it advance without the setpoint of a frame that arrived.
     lossy = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.03", "--seed", "3", "--loss", "0.1",
                                                   "--latency", "0.01", *PAPER],
                 ["--latency-compensation", "0.02", "--config", paper], log_dir=tmp_path / "l", connect="udpout")
     assert lossy.returncode == 0, lossy.stdout + lossy.stderr
-    lossy.load_control(tmp_path / "lcsv")
+    lossy.load_control()
     rms_nominal, _ = nominal.error_after(6.0)
     rms_lossy, _ = lossy.error_after(6.0)
     assert rms_lossy < 2.0 * rms_nominal + 0.005, (rms_nominal, rms_lossy)
@@ -150,7 +162,7 @@ def test_circle_survives_link_latency(tmp_path, companion_toml, rate, latency):
                  ["--rate", str(rate), "--latency-compensation", str(2 * latency), "--config", str(companion_toml())],
                  log_dir=tmp_path / "logs", connect="udpout")
     assert flight.returncode == 0, flight.stdout + flight.stderr
-    flight.load_control(tmp_path / "csv")
+    flight.load_control()
     rms, mx = flight.error_after(5.0)
     assert rms < RMS_BOUND, (rms, mx)
 
@@ -168,7 +180,7 @@ def test_baseline_controller_flies_over_mavlink(tmp_path):
     flight = fly("paper_takeoff_hover_land", ["--lockstep", *PAPER], ["--controller", "cascade"],
                  log_dir=tmp_path / "logs")
     assert flight.returncode == 0, flight.stdout + flight.stderr
-    flight.load_control(tmp_path / "csv")
+    flight.load_control()
     rms, _ = flight.error_after(6.0)
     assert rms < 0.10
 
@@ -246,7 +258,7 @@ def test_hostile_datagrams_do_not_disturb_the_flight(tmp_path, companion_toml):
                  log_dir=tmp_path / "logs", during=_during_mission(blast))
     assert flight.returncode == 0, flight.stdout + flight.stderr
     assert "Traceback" not in flight.stderr
-    flight.load_control(tmp_path / "csv")
+    flight.load_control()
     rms, _ = flight.error_after(6.0)
     assert rms < RMS_BOUND
     undecodable = int(re.search(r"undecodable packets (\d+)", flight.stdout).group(1))
@@ -259,7 +271,7 @@ def test_sigint_lands_under_control_and_exits_1(tmp_path):
                  during=_during_mission(lambda proc, ports: proc.send_signal(signal.SIGINT)))
     assert flight.returncode == 1, flight.stdout + flight.stderr
     assert "landing under control" in flight.stdout and "phase: disarmed" in flight.stdout
-    c = flight.load_control(tmp_path / "csv")
+    c = flight.load_control()
     assert abs(c["pos_z"][-1] - c["pos_z"][0]) < 0.1
 
 
@@ -282,7 +294,7 @@ def test_px4_position_flyer_hands_the_reference_to_px4(tmp_path):
     assert targets and all(m.type_mask == 0 and m.coordinate_frame == 1 and m.target_system == 1 for m in targets)
     t = np.array([m.time_boot_ms for m in targets]) * 1e-3
     assert np.median(np.diff(t)) == pytest.approx(0.02, abs=0.002)
-    c = flight.load_control(tmp_path / "csv")
+    c = flight.load_control()
     flying = np.isin(c["phase_name"], ("takeoff", "mission", "landing"))
     assert flying.sum() == len(targets)                     # one control record per target sent
     first, last = (next(i for i, m in enumerate(msgs) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"),

@@ -29,7 +29,7 @@ def test_hostile_frames_at_both_ends_during_a_flight(tmp_path, companion_toml):
     assert flight.returncode == 0, flight.stdout[-3000:] + flight.stderr
     assert "Traceback" not in flight.stderr and "Traceback" not in flight.mock_output
     assert "[sitl_mock] exit:" in flight.mock_output and not re.search(r"\[sitl_mock\] dropped", flight.mock_output)
-    flight.load_control(tmp_path / "csv")
+    flight.load_control()
     rms, _ = flight.error_after(6.0)
     assert rms < RMS_BOUND, rms
     gap, autopilot_heartbeats, simulated = heartbeat_gaps(flight.log_path)

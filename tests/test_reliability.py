@@ -170,7 +170,7 @@ def test_second_companion_never_controls_an_occupied_vehicle(tmp_path, companion
                  during=intrude)
     assert flight.returncode == 1 and "landing under control" in flight.stdout, flight.stdout + flight.stderr
     assert "phase: disarmed" in flight.stdout
-    flight.load_control(tmp_path / "csv")
+    flight.load_control()
     assert flight.error_after(4.0, phases=("mission",))[0] < RMS_BOUND
     p, out, err = second["gcs"]
     assert p.returncode == 1 and "another offboard controller is flying it" in out, out + err
@@ -234,7 +234,7 @@ def paper_gains(tmp_path_factory):
 def nominal_flight(tmp_path_factory, paper_gains):
     work = tmp_path_factory.mktemp("nominal")
     flight = fly("circle", ["--lockstep", *PAPER], ["--config", str(paper_gains)], log_dir=work / "logs")
-    flight.load_control(work / "csv")
+    flight.load_control()
     return flight
 
 
@@ -249,7 +249,7 @@ def test_wall_clock_jump_mid_flight_changes_nothing_in_control(tmp_path, nominal
                  during=jump_at_mission, program=program)
     assert flight.returncode == 0, flight.stdout + flight.stderr
     assert "wall clock jumped" in flight.stdout
-    c = flight.load_control(tmp_path / "csv")
+    c = flight.load_control()
     # The log's record stamps are wall time (the tlog format) and did jump: the injection worked.
     stamps = np.array([t for t, _, _ in tlog_records(flight.log_path)])
     assert np.any(np.abs(np.diff(stamps) - jump) < 60.0)

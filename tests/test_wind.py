@@ -119,7 +119,7 @@ def test_companion_config_overlay_turns_d_hat_on_over_mavlink(tmp_path):
         flight = fly("paper_takeoff_hover_land", ["--lockstep", "--disturbance", "none", "--wind", "3,0,0"],
                      ["--config", str(cfg)], log_dir=tmp_path / name)
         assert flight.returncode == 0, flight.stdout + flight.stderr
-        c = flight.load_control(tmp_path / f"{name}_csv")
+        c = flight.load_control()
         hover = (c["t_mission"] > 9.0) & (c["t_mission"] < 14.0)
         errors[name] = float(np.sqrt(np.mean(c["err_norm"][hover] ** 2)))
     assert errors["paper"] > 0.1

@@ -43,7 +43,7 @@ def run(mock_args, companion_args, label, mission="paper_takeoff_hover_land"):
     cpu = _children_cpu() - cpu0
     if f.returncode != 0:
         raise SystemExit(f"{label}: companion exit {f.returncode}\n{f.stdout[-2000:]}\n{f.stderr}")
-    c = f.load_control(work / "csv")
+    c = f.load_control()
     found = re.search(r"cpu ([\d.]+) s in ([\d.]+) s", f.stdout)
     sim = float(c["time"][-1])
     flown = float(c["time"][-1] - c["time"][0])

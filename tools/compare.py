@@ -285,7 +285,7 @@ def run_mavlink_case(case: Case, row: dict) -> dict:
         if flight.log_path is None:
             row.update(status="failed", failure=f"companion exit {flight.returncode}, no log")
             return row
-        c = flight.load_control(tmp / "csv")
+        c = flight.load_control()
         if not c:
             row.update(status="failed", failure=f"companion exit {flight.returncode}, no control records")
             return row

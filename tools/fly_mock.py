@@ -100,22 +100,14 @@ class Flight:
     wall_time: float
     control: dict | None = None
 
-    def load_control(self, out_dir: Path) -> dict:
-        """control.csv of the flight's log as arrays by column (phase_name as strings)."""
-        import csv
-        from companion.tools.log2csv import convert
-        convert(self.log_path, out_dir)
-        rows = list(csv.DictReader((out_dir / "control.csv").open()))
-        cols = {}
-        if not rows:
-            return cols
-        for key in rows[0]:
-            if key == "phase_name":
-                cols[key] = np.array([r[key] for r in rows])
-            else:
-                cols[key] = np.array([float(r[key]) if r[key] != "" else np.nan for r in rows])
-        self.control = cols
-        return cols
+    def load_control(self, out_dir: Path | None = None) -> dict:
+        """control.csv's columns of the flight's log as arrays (phase_name as strings); with ``out_dir``
+        the log's CSVs are written there too (log2csv)."""
+        from companion.tools.log2csv import control_table, convert
+        if out_dir is not None:
+            convert(self.log_path, out_dir)
+        self.control = control_table(self.log_path)
+        return self.control
 
     def tracking_mask(self, phases=("takeoff", "mission", "landing"), crawl_height: float = 1.0) -> np.ndarray:
         """Control records in ``phases`` with a mission time, without the final crawl (reference within

@@ -248,7 +248,7 @@ def _main(argv) -> int:
     if nominal.returncode != 0 or nominal.log_path is None:
         raise RuntimeError(f"the flight without frames failed (exit {nominal.returncode}): "
                            f"{(nominal.stderr.strip().splitlines() or ['no output'])[-1]}")
-    nominal_rms = max(_mission_rms(nominal.load_control(work / "nominal_csv")))
+    nominal_rms = max(_mission_rms(nominal.load_control()))
     flight, fuzzer = fuzzed_flight(args.frames, args.seed, args.mission, args.repeat, work / "logs", extra, vehicle)
     print(f"companion exit {flight.returncode}, wall {flight.wall_time:.1f} s; frames sent {fuzzer.count}:")
     if flight.log_path is None:
@@ -259,7 +259,7 @@ def _main(argv) -> int:
     print("companion's summary: " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())))
     tracebacks = ("Traceback" in flight.stderr) + ("Traceback" in flight.mock_output)
     dropped = len(re.findall(r"\[sitl_mock\] dropped", flight.mock_output))
-    c = flight.load_control(work / "csv")
+    c = flight.load_control()
     rms = max(_mission_rms(c))
     bound = NOMINAL_FACTOR * nominal_rms + NOMINAL_SLACK_M
     gap, theirs, sim = heartbeat_gaps(flight.log_path)

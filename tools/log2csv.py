@@ -23,6 +23,8 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
@@ -30,7 +32,7 @@ from pymavlink import mavutil  # noqa: E402
 from companion.console import Parser, UsageError, existing_file, run, writable_dir  # noqa: E402
 from companion.flight import PHASES  # noqa: E402
 from companion.flightlog import (CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, CONTROL_INDEX,  # noqa: E402
-                                 control_columns)
+                                 control_columns, read_control)
 
 PROG = "companion-log2csv"
 BOOT_USEC_LIMIT = 1e12   # time_usec below this is time since boot, above it unix time
@@ -47,16 +49,32 @@ def boot_time(msg) -> float | None:
 
 
 def control_rows(data) -> dict:
-    """Named values of one control record, plus derived error columns."""
-    cols = control_columns()
-    row = dict(zip(cols, data[:len(cols)]))
+    """Named values of control records plus derived error columns: floats and a str for one record
+    (``data``: [DEBUG_ARRAY_SIZE]), arrays by column for several ([n, DEBUG_ARRAY_SIZE])."""
+    data = np.asarray(data, dtype=np.float64)
+    row = {c: data[..., i] for i, c in enumerate(control_columns())}
     err = [row[f"pos_{a}"] - row[f"pos_d_{a}"] for a in "xyz"]
     for a, e in zip("xyz", err):
         row[f"err_{a}"] = e
-    row["err_norm"] = math.sqrt(sum(e * e for e in err))
-    code = row["phase"]
-    row["phase_name"] = PHASES[int(code)] if math.isfinite(code) and 0 <= int(code) < len(PHASES) else ""
+    row["err_norm"] = np.sqrt(err[0] * err[0] + err[1] * err[1] + err[2] * err[2])
+    names = [PHASES[int(code)] if math.isfinite(code) and 0 <= int(code) < len(PHASES) else ""
+             for code in np.atleast_1d(row["phase"]).tolist()]
+    if data.ndim == 1:
+        row = {c: float(v) for c, v in row.items()}
+        row["phase_name"] = names[0]
+    else:
+        row["phase_name"] = np.array(names)
     return row
+
+
+def control_table(log: str | Path) -> dict:
+    """control.csv's columns (``CONTROL_HEADER``) of a .tlog as arrays, read without pymavlink; {} for a
+    log without control records."""
+    times, records = read_control(log)
+    if len(times) == 0:
+        return {}
+    columns = control_rows(records)
+    return {"time": times, **{c: columns[c] for c in CONTROL_HEADER[1:]}}
 
 
 CONTROL_HEADER = (["time"] + [c for c in control_columns() if c != "phase"]

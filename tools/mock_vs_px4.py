@@ -56,14 +56,10 @@ def flight_figures(control: dict) -> dict:
 
 
 def load_control(log: Path, out: Path) -> dict:
-    import csv
-    from log2csv import convert
+    """The log's CSVs into ``out``; control.csv's columns as arrays ({} without control records)."""
+    from log2csv import control_table, convert
     convert(log, out)
-    rows = list(csv.DictReader((out / "control.csv").open())) if (out / "control.csv").exists() else []
-    if not rows:
-        return {}
-    return {k: (np.array([r[k] for r in rows]) if k == "phase_name" else
-                np.array([float(r[k]) if r[k] != "" else np.nan for r in rows])) for k in rows[0]}
+    return control_table(log)
 
 
 def fly_px4(controller: str, mission: str, work: Path) -> dict:
