@@ -104,10 +104,15 @@ def fly(mission: Mission, controller, plant: Plant, *, controller_rate: float = 
         ref = Reference(p[0], p[1], p[2], p[3], p[4], ref_yaw[k, 0], ref_yaw[k, 1], ref_yaw[k, 2])
         out = controller.step(times[k], state, ref, sat)
         u, sat = plant.allocate(min(out.thrust, thrust_limit), out.torque)
-        sig = out.signals if isinstance(out.signals, Signals) else Signals.from_dict(out.signals)
         if layout is None:
-            layout, signal_rows = sig.layout, np.zeros((n, sig.values.size))
-        signal_rows[k] = sig.values
+            first = out.signals if isinstance(out.signals, Signals) else Signals.from_dict(out.signals)
+            layout, signal_rows = first.layout, np.zeros((n, first.values.size))
+        if isinstance(out.signals, Signals):
+            signal_rows[k] = out.signals.values
+        else:                                   # a baseline's dict: the same names every step
+            row = signal_rows[k]
+            for name, value in out.signals.items():
+                row[layout[name]] = value
         rec["position"][k] = x[POS]
         rec["velocity"][k] = x[VEL]
         rec["sigma"][k] = x[SIGMA]
