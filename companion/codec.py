@@ -165,12 +165,14 @@ def _make_decoder(cls):
 
 
 # The hot messages: sent (PACKED) or received (PARSED) at the control rate by the companion or the mock,
-# and those received at stream rates (PX4's 10 Hz and 5 Hz streams, commands, TIMESYNC).
+# those received at stream rates (PX4's 10 Hz and 5 Hz streams, commands, TIMESYNC), and the test peers'
+# (ATTITUDE at up to 250 Hz, SIH's ground truth HIL_STATE_QUATERNION).
 PACKED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_target_message,
           mavlink2.MAVLink_debug_float_array_message)
 PARSED = PACKED + tuple(getattr(mavlink2, f"MAVLink_{name}_message") for name in (
     "heartbeat", "timesync", "extended_sys_state", "distance_sensor", "gps_raw_int", "sys_status",
-    "command_long", "command_ack", "attitude_target", "local_position_ned", "attitude_quaternion"))
+    "command_long", "command_ack", "attitude_target", "local_position_ned", "attitude_quaternion",
+    "attitude", "hil_state_quaternion"))
 PACK = {cls.id: packer(cls.msgname) for cls in PACKED}
 _PARSE = {cls.id: _make_decoder(cls)[1] for cls in PARSED}
 pack_odometry = PACK[mavlink2.MAVLINK_MSG_ID_ODOMETRY]
@@ -188,6 +190,7 @@ class Parser:
     def __init__(self, stream: bool = False):
         self.stream = stream
         self.counts = dict.fromkeys(DROP_KINDS, 0)
+        self.unknown_ids: dict[int, int] = {}         # frames of ids outside the common dialect, by id
         self.frames = 0
         self._rest = b""
 
@@ -230,6 +233,7 @@ class Parser:
             extra = CRC_EXTRA.get(msg_id)
             if extra is None:
                 counts[UNKNOWN_ID] += 1
+                self.unknown_ids[msg_id] = self.unknown_ids.get(msg_id, 0) + 1
                 i = end
                 continue
             body_end = i + header + length

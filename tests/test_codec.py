@@ -127,6 +127,7 @@ def test_parser_counts_each_kind_and_keeps_the_good_frames():
     assert decoded[1].get_srcSystem() == 3                  # the MAVLink 1 frame
     c = parser.counts
     assert c[codec.TRUNCATED] == 1 and c[codec.BAD_CRC] == 1 and c[codec.UNKNOWN_ID] == 1
+    assert parser.unknown_ids == {0xFFFF: 1}
     assert c[codec.BAD_FLAGS] == 1 and c[codec.NOT_MAVLINK] >= 4
     # A datagram parser never carries a cut-off frame into the next datagram.
     assert [m[0] for m in parser.feed(hb[7:] + hb)] == [0]

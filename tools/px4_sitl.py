@@ -34,6 +34,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from companion import codec  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 ENV_VAR = "PX4_SITL"
 DEFAULT_SCRIPT = REPO.parent / "shared" / "px4-sitl" / "px4-sitl"
@@ -352,8 +354,7 @@ class TruthRecorder:
                                             0, 0, 0, 0, 0)
 
     def _run(self) -> None:
-        mav = mavlink2.MAVLink(None)
-        mav.robust_parsing = True
+        parser, decoder = codec.Parser(), codec.Decoder()
         next_request = time.monotonic() + self.RATE_RETRY_S
         while not self._stop.is_set():
             if self._encoder is not None and not self._rate_acked.is_set() and time.monotonic() > next_request:
@@ -366,8 +367,10 @@ class TruthRecorder:
             except OSError:
                 return
             now = time.time()
-            for msg in mav.parse_buffer(data) or ():
-                msg_id = msg.get_msgId()
+            for msg_id, frame, header in parser.feed(data):
+                msg = decoder.decode(msg_id, frame, header)
+                if msg is None:
+                    continue
                 if msg_id == mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
                     sample = TruthSample(now, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 1e-2,
                                          msg.vy * 1e-2, msg.vz * 1e-2, *msg.attitude_quaternion, msg.rollspeed,

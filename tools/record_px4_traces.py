@@ -41,9 +41,9 @@ from pathlib import Path
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from companion.link import MavLink  # noqa: E402
 from companion.tools.px4_sitl import TruthRecorder  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -80,9 +80,8 @@ class Flight:
     """
 
     def __init__(self, connect: str, target_system: int, truth=None, timeout: float = 300.0):
-        self.conn = mavutil.mavlink_connection(connect, source_system=target_system, source_component=191,
-                                               dialect="common", robust_parsing=True)
-        self.mav = self.conn.mav
+        self.link = MavLink(connect, source_system=target_system, source_component=191)
+        self.conn, self.mav = self.link.conn, self.link.mav
         self.target = target_system
         self.truth = truth
         self.timeout = timeout
@@ -169,15 +168,11 @@ class Flight:
         frame = False
         end = time.monotonic() + wait
         while True:
-            m = self.conn.recv_match(blocking=False)
-            if m is None:
-                if frame or time.monotonic() >= end:
-                    return frame
-                self.conn.select(min(0.002, max(end - time.monotonic(), 0.0)))
-                continue
-            if m.get_type() == "BAD_DATA":
-                continue
-            frame |= self._handle(m, time.time())
+            for m in self.link.receive():
+                frame |= self._handle(m, time.time())
+            if frame or time.monotonic() >= end:
+                return frame
+            self.link.wait(min(0.002, max(end - time.monotonic(), 0.0)))
 
     def start(self, streams: dict[str, float] = STREAM_RATES) -> None:
         """Say hello, raise ``streams`` (name -> Hz) and wait for the first frame."""
@@ -222,11 +217,15 @@ class Flight:
         """Messages per second by name (ids pymavlink cannot decode by number) over ``seconds`` of peer time."""
         self.counts.clear()
         self.counting = True
+        unknown = dict(self.link.parser.unknown_ids)
         t0 = self.t
         while self.t < t0 + seconds:
             self._send(setpoint)
             self._poll(0.1)
         self.counting = False
+        for msg_id, n in self.link.parser.unknown_ids.items():
+            if n > unknown.get(msg_id, 0):
+                self.counts[f"UNKNOWN_{msg_id}"] = n - unknown.get(msg_id, 0)
         span = self.t - t0
         return {name: round(n / span, 2) for name, n in sorted(self.counts.items())}
 
