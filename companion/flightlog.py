@@ -132,19 +132,12 @@ class TlogWriter:
             self._fh = None
 
 
-def read_control(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(autopilot time [s], records [n, DEBUG_ARRAY_SIZE]) of every control step in a .tlog, in order.
-
-    Fast (companion.codec, no pymavlink): hours of flight read in seconds. A log cut off by a killed
-    process reads up to its last whole record.
-    """
+def tlog_frames(path: str | Path):
+    """(record time [us, unix, the low bit marking ours], message id, whole frame, header length) of every
+    record of a .tlog, in order, up to the last whole record (a log cut off by a killed process)."""
     from companion import codec
     data = Path(path).read_bytes()
-    decoder = codec.Decoder()
-    times, rows = [], []
     i, n = 0, len(data)
-    array_id = mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
-    name = CONTROL_ARRAY_NAME.encode()
     while i + 8 + codec.HEADER_V1 <= n:
         j = i + 8
         magic, length = data[j], data[j + 1]
@@ -157,15 +150,30 @@ def read_control(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             size = header + length + 2
             msg_id = data[j + 5]
         else:
-            break                                 # not a tlog record: the file is damaged from here on
+            return                                # not a tlog record: the file is damaged from here on
         if j + size > n:
-            break
+            return
+        yield int.from_bytes(data[i:j], "big"), msg_id, data[j:j + size], header
+        i = j + size
+
+
+def read_control(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(autopilot time [s], records [n, DEBUG_ARRAY_SIZE]) of every control step in a .tlog, in order.
+
+    Fast (companion.codec, no pymavlink): hours of flight read in seconds. A log cut off by a killed
+    process reads up to its last whole record.
+    """
+    from companion import codec
+    decoder = codec.Decoder()
+    times, rows = [], []
+    array_id = mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
+    name = CONTROL_ARRAY_NAME.encode()
+    for _, msg_id, frame, header in tlog_frames(path):
         if msg_id == array_id:
-            msg = decoder.decode(msg_id, data[j:j + size], header)
+            msg = decoder.decode(msg_id, frame, header)
             if msg.name == name and msg.array_id == CONTROL_ARRAY_ID:
                 times.append(msg.time_usec * 1e-6)
                 rows.append(msg.data)
-        i = j + size
     return np.array(times), np.array(rows, dtype=np.float64).reshape(-1, DEBUG_ARRAY_SIZE)
 
 

@@ -211,15 +211,17 @@ def finite(*values: float) -> bool:
 
 
 def tlog_records(path) -> list:
-    """(unix time [s], sent or logged by us, message) of every record of a companion's .tlog."""
-    mlog = mavutil.mavlink_connection(str(path), dialect="common", robust_parsing=True)
+    """(unix time [s], sent or logged by us, message) of every record of a companion's .tlog (read with
+    companion.codec; log2csv's test and test_reliability's mavlogdump.py read logs with pymavlink)."""
+    from companion import codec
+    from companion.flightlog import tlog_frames
+    decoder = codec.Decoder()
     out = []
-    while True:
-        m = mlog.recv_msg()
-        if m is None:
-            return out
-        if m.get_type() != "BAD_DATA":
-            out.append((m._timestamp, m.get_srcComponent() != 1, m))
+    for stamp, msg_id, frame, header in tlog_frames(path):
+        m = decoder.decode(msg_id, frame, header)
+        if m is not None:
+            out.append((stamp * 1e-6, m.get_srcComponent() != 1, m))
+    return out
 
 
 def our_texts(records) -> list:
