@@ -2,7 +2,7 @@
 
 The one table of PX4 modes for the companion, the mock and the tests. A PX4 HEARTBEAT's
 ``custom_mode`` is ``(sub << 24) | (main << 16)`` (facts section 4); main and AUTO sub-mode
-numbers are pymavlink's ``PX4_CUSTOM_*`` constants where it has them. MAV_RESULT, MAV_CMD,
+numbers are PX4's (pymavlink's ``PX4_CUSTOM_*`` constants where it has them). MAV_RESULT, MAV_CMD,
 MAV_MODE_FLAG and the other MAVLink enums are pymavlink's (``mavlink2`` below).
 """
 
@@ -12,24 +12,21 @@ import os
 from enum import Enum
 
 os.environ.setdefault("MAVLINK20", "1")
-os.environ.setdefault("MAVLINK_DIALECT", "common")   # mavutil would load every dialect ("all") at import
-from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-MAIN_AUTO = mavutil.PX4_CUSTOM_MAIN_MODE_AUTO
+# PX4's main modes and AUTO sub-modes (src/modules/commander/px4_custom_mode.h; test_companion_units holds them to
+# pymavlink's PX4_CUSTOM_* constants, which mavutil defines: the mock does not import mavutil for them).
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED, MAIN_RATTITUDE = range(1, 9)
 MAIN_MODE_NAMES = {
-    mavutil.PX4_CUSTOM_MAIN_MODE_MANUAL: "MANUAL", mavutil.PX4_CUSTOM_MAIN_MODE_ALTCTL: "ALTCTL",
-    mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL: "POSCTL", MAIN_AUTO: "AUTO",
-    mavutil.PX4_CUSTOM_MAIN_MODE_ACRO: "ACRO", mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD: "OFFBOARD",
-    mavutil.PX4_CUSTOM_MAIN_MODE_STABILIZED: "STABILIZED", mavutil.PX4_CUSTOM_MAIN_MODE_RATTITUDE: "RATTITUDE",
-    10: "TERMINATION", 11: "ALTITUDE_CRUISE",        # not in pymavlink (px4_custom_mode.h)
+    MAIN_MANUAL: "MANUAL", MAIN_ALTCTL: "ALTCTL", MAIN_POSCTL: "POSCTL", MAIN_AUTO: "AUTO", MAIN_ACRO: "ACRO",
+    MAIN_OFFBOARD: "OFFBOARD", MAIN_STABILIZED: "STABILIZED", MAIN_RATTITUDE: "RATTITUDE",
+    10: "TERMINATION", 11: "ALTITUDE_CRUISE",
 }
+SUB_READY, SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = range(1, 7)
+SUB_FOLLOW_TARGET = 8
 AUTO_SUB_MODE_NAMES = {
-    mavutil.PX4_CUSTOM_SUB_MODE_AUTO_READY: "READY", mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF: "TAKEOFF",
-    mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER: "LOITER", mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION: "MISSION",
-    mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL: "RTL", mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND: "LAND",
-    mavutil.PX4_CUSTOM_SUB_MODE_AUTO_FOLLOW_TARGET: "FOLLOW_TARGET",
-    9: "PRECLAND", 10: "VTOL_TAKEOFF",               # not in pymavlink
+    SUB_READY: "READY", SUB_TAKEOFF: "TAKEOFF", SUB_LOITER: "LOITER", SUB_MISSION: "MISSION", SUB_RTL: "RTL",
+    SUB_LAND: "LAND", SUB_FOLLOW_TARGET: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF",
 }
 
 
@@ -46,12 +43,12 @@ def split_custom_mode(value: int) -> tuple[int, int]:
 class Mode(Enum):
     """The PX4 modes the companion commands and the mock flies, valued (main, sub)."""
 
-    HOLD = (MAIN_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER)
-    POSCTL = (mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL, 0)
-    OFFBOARD = (mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD, 0)
-    LAND = (MAIN_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND)
-    RTL = (MAIN_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL)
-    TAKEOFF = (MAIN_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF)
+    HOLD = (MAIN_AUTO, SUB_LOITER)
+    POSCTL = (MAIN_POSCTL, 0)
+    OFFBOARD = (MAIN_OFFBOARD, 0)
+    LAND = (MAIN_AUTO, SUB_LAND)
+    RTL = (MAIN_AUTO, SUB_RTL)
+    TAKEOFF = (MAIN_AUTO, SUB_TAKEOFF)
 
     @property
     def main(self) -> int:

@@ -576,3 +576,17 @@ def test_timesync_tells_a_real_time_clock_from_lockstep():
     assert real.autopilot_time(10_000_000_000) == pytest.approx(15.0, abs=1e-6)
     assert slow.autopilot_time(10_000_000_000) == pytest.approx(0.995 * 10.0 + 5.0, abs=1e-4)
     assert slow.drift == pytest.approx(-0.005, abs=1e-6)
+
+
+def test_px4_mode_numbers_are_pymavlinks():
+    from pymavlink import mavutil
+
+    from companion import px4
+    for name, main in (("MANUAL", px4.MAIN_MANUAL), ("ALTCTL", px4.MAIN_ALTCTL), ("POSCTL", px4.MAIN_POSCTL),
+                       ("AUTO", px4.MAIN_AUTO), ("ACRO", px4.MAIN_ACRO), ("OFFBOARD", px4.MAIN_OFFBOARD),
+                       ("STABILIZED", px4.MAIN_STABILIZED), ("RATTITUDE", px4.MAIN_RATTITUDE)):
+        assert getattr(mavutil, f"PX4_CUSTOM_MAIN_MODE_{name}") == main and px4.MAIN_MODE_NAMES[main] == name
+    for name, sub in (("READY", px4.SUB_READY), ("TAKEOFF", px4.SUB_TAKEOFF), ("LOITER", px4.SUB_LOITER),
+                      ("MISSION", px4.SUB_MISSION), ("RTL", px4.SUB_RTL), ("LAND", px4.SUB_LAND),
+                      ("FOLLOW_TARGET", px4.SUB_FOLLOW_TARGET)):
+        assert getattr(mavutil, f"PX4_CUSTOM_SUB_MODE_AUTO_{name}") == sub and px4.AUTO_SUB_MODE_NAMES[sub] == name
