@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.jit import njit
 from companion.state import Reference
 
 DERIVS = 5  # position, velocity, acceleration, jerk, snap
@@ -40,18 +41,79 @@ def _derivative_table(coeffs: np.ndarray) -> np.ndarray:
 
 
 _TABLES = {order: _derivative_table(_rest_to_rest_coeffs(order)) for order in (5, 7)}
-_POWERS = {order: np.arange(order + 1)[:, None] for order in (5, 7)}
-_DERIV_ORDER = np.arange(DERIVS)[:, None]
+
+
+@njit(cache=True)
+def smoothstep_into(tau, scale, table, out):
+    """out[k, i]: the k-th time derivative (k < 5) of the rest-to-rest step s at tau[i] = t/T (scale = 1/T);
+    ``table`` from ``_derivative_table``. s is held at 0 and 1 outside [0, 1], its derivatives are 0 there."""
+    m = table.shape[1]
+    for i in range(tau.size):
+        x = min(max(tau[i], 0.0), 1.0)
+        inside = 0.0 < tau[i] < 1.0
+        factor = 1.0
+        for k in range(DERIVS):
+            if k > 0 and not inside:
+                out[k, i] = 0.0
+                continue
+            acc = 0.0
+            for j in range(m - 1, -1, -1):
+                acc = acc * x + table[k, j]
+            out[k, i] = acc * factor
+            factor *= scale
 
 
 def _smoothstep(tau: np.ndarray, scale: float, order: int = 5) -> np.ndarray:
     """Rest-to-rest step s(t/T) and its first four time derivatives (scale = 1/T); shape (5, n)."""
-    t = np.clip(tau, 0.0, 1.0)
-    d = _TABLES[order] @ (t[None, :] ** _POWERS[order])
-    d *= scale ** _DERIV_ORDER
-    outside = (tau <= 0.0) | (tau >= 1.0)
-    d[1:, outside] = 0.0
-    return d
+    out = np.empty((DERIVS, tau.size))
+    smoothstep_into(tau, float(scale), _TABLES[order], out)
+    return out
+
+
+@njit(cache=True)
+def _ramp_integral(tau, length):
+    """Integral over [0, tau*length] s of a minimum-jerk step lasting ``length`` s (1 after it)."""
+    x = min(max(tau, 0.0), 1.0)
+    return length * (2.5 * x ** 4 - 3.0 * x ** 5 + x ** 6) + length * max(tau - 1.0, 0.0)
+
+
+@njit(cache=True)
+def periodic_curve_into(t, rate, duration, ramp, figure8, size_x, size_y, table, p, theta):
+    """A PeriodicCurve at local times t: position derivatives relative to its phase-0 point into p (5, 3, n),
+    the phase theta and its four derivatives into theta (5, n). The phase rate ramps 0 -> ``rate`` -> 0 over
+    ``ramp`` s at both ends; a circle of radius size_x, or (``figure8``) a Gerono lemniscate size_x long in x
+    and size_y wide in y."""
+    n = t.size
+    up = np.empty((DERIVS, n))
+    down = np.empty((DERIVS, n))
+    smoothstep_into(t / ramp, 1.0 / ramp, table, up)
+    smoothstep_into((t - (duration - ramp)) / ramp, 1.0 / ramp, table, down)
+    c = np.empty((DERIVS, 2))
+    for i in range(n):
+        th = rate * (_ramp_integral(t[i] / ramp, ramp) - _ramp_integral((t[i] - (duration - ramp)) / ramp, ramp))
+        theta[0, i] = th
+        for k in range(1, DERIVS):
+            theta[k, i] = rate * (up[k - 1, i] - down[k - 1, i])
+        for k in range(DERIVS):             # d^k/dtheta^k of the curve point
+            shift = k * 0.5 * math.pi
+            if figure8:
+                c[k, 0] = 0.5 * size_x * math.sin(th + shift)
+                c[k, 1] = 0.5 * size_y * 2.0 ** k * math.sin(2.0 * th + shift)
+            else:
+                c[k, 0] = size_x * math.cos(th + shift)
+                c[k, 1] = size_x * math.sin(th + shift)
+        if not figure8:
+            c[0, 0] -= size_x
+        d1, d2, d3, d4 = theta[1, i], theta[2, i], theta[3, i], theta[4, i]
+        for a in range(2):                  # the chain rule through theta(t)
+            p[0, a, i] = c[0, a]
+            p[1, a, i] = c[1, a] * d1
+            p[2, a, i] = c[2, a] * d1 ** 2 + c[1, a] * d2
+            p[3, a, i] = c[3, a] * d1 ** 3 + 3.0 * c[2, a] * d1 * d2 + c[1, a] * d3
+            p[4, a, i] = (c[4, a] * d1 ** 4 + 6.0 * c[3, a] * d1 ** 2 * d2 + c[2, a] * (3.0 * d2 ** 2 + 4.0 * d1 * d3)
+                          + c[1, a] * d4)
+        for k in range(DERIVS):
+            p[k, 2, i] = 0.0
 
 
 class Segment:
@@ -163,57 +225,19 @@ class PeriodicCurve(Segment):
     yaw_mode: str = "fixed"
     phase: str = "mission"
 
-    def _phase(self, t):
-        """theta and four derivatives; the rate ramps 0 -> 2 pi/period -> 0 over ``ramp`` s."""
-        w = 2.0 * math.pi / self.period
-        T, r = self.duration, self.ramp
-        up = _smoothstep(t / r, 1.0 / r)
-        down = _smoothstep((t - (T - r)) / r, 1.0 / r)
-        h = up - down                       # rate profile and its derivatives, shape (5, n)
-        # theta = w * integral of h: closed form of the integral of a minimum-jerk step.
-        def integral(tau, length):
-            tc = np.clip(tau, 0.0, 1.0)
-            inner = length * (2.5 * tc**4 - 3.0 * tc**5 + tc**6)
-            return inner + length * np.maximum(tau - 1.0, 0.0)
-        theta = w * (integral(t / r, r) - integral((t - (T - r)) / r, r))
-        out = np.empty((DERIVS, t.size))
-        out[0] = theta
-        out[1:] = w * h[:4]
-        return out
-
-    def _curve(self, theta):
-        """Curve point relative to the phase-0 point, and derivatives d^k/dtheta^k, shape (5, 3, n)."""
-        c = np.zeros((DERIVS, 3, theta.size))
-        if self.shape == "circle":
-            rad = self.size[0]
-            for k in range(DERIVS):
-                c[k, 0] = rad * np.cos(theta + k * math.pi / 2)
-                c[k, 1] = rad * np.sin(theta + k * math.pi / 2)
-            c[0, 0] -= rad
-        elif self.shape == "figure8":
-            ax, ay = self.size[0] / 2.0, self.size[1] / 2.0
-            for k in range(DERIVS):
-                c[k, 0] = ax * np.sin(theta + k * math.pi / 2)
-                c[k, 1] = ay * (2.0 ** k) * np.sin(2 * theta + k * math.pi / 2)
-        else:
-            raise ValueError(f"unknown curve shape {self.shape!r}")
-        return c
-
     def evaluate(self, t):
-        th = self._phase(t)
-        f = self._curve(th[0])
-        d1, d2, d3, d4 = th[1], th[2], th[3], th[4]
+        if self.shape not in ("circle", "figure8"):
+            raise ValueError(f"unknown curve shape {self.shape!r}")
         p = np.empty((DERIVS, 3, t.size))
-        p[0] = f[0] + np.asarray(self.start, float)[:, None]
-        p[1] = f[1] * d1
-        p[2] = f[2] * d1**2 + f[1] * d2
-        p[3] = f[3] * d1**3 + 3 * f[2] * d1 * d2 + f[1] * d3
-        p[4] = f[4] * d1**4 + 6 * f[3] * d1**2 * d2 + f[2] * (3 * d2**2 + 4 * d1 * d3) + f[1] * d4
+        th = np.empty((DERIVS, t.size))
+        periodic_curve_into(t, 2.0 * math.pi / self.period, float(self.duration), float(self.ramp),
+                            self.shape == "figure8", float(self.size[0]), float(self.size[-1]), _TABLES[5], p, th)
+        p[0] += np.asarray(self.start, float)[:, None]
         y = np.zeros((3, t.size))
         if self.yaw_mode == "tangent" and self.shape == "circle":
             y[0] = th[0] + math.pi / 2
-            y[1] = d1
-            y[2] = d2
+            y[1] = th[1]
+            y[2] = th[2]
         else:
             y[0] = self.yaw
         return p, y
