@@ -11,7 +11,7 @@ import socket
 import sys
 from pathlib import Path
 
-from companion.console import EXIT_USAGE, Parser, baud_rate, number, run, writable_dir
+from companion.console import EXIT_USAGE, Parser, baud_rate, name_or_file, number, run, writable_dir
 
 
 _rate = number(1.0, 250.0, float, "Hz")
@@ -49,9 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pymavlink connection string: udp:HOST:PORT (listen), udpin:, udpout:, tcp:HOST:PORT, "
                         "or a serial device (/dev/ttyACM0, with --baud)")
     p.add_argument("--baud", type=baud_rate, default=57600, help="serial baud rate (default 57600)")
-    p.add_argument("--mission", default="paper_takeoff_hover_land", metavar="FILE",
+    p.add_argument("--mission", type=name_or_file, default="paper_takeoff_hover_land", metavar="FILE",
                    help="mission TOML file or name in config/missions (default: the paper's take-off, hover, landing)")
-    p.add_argument("--config", default=None, metavar="FILE",
+    p.add_argument("--config", type=name_or_file, default=None, metavar="FILE",
                    help="companion TOML (thrust model, limits, geofence, ...; optional [msmc] overrides of "
                         "config/controller.toml); default config/companion.toml")
     p.add_argument("--rate", type=_rate, default=100.0, metavar="HZ", help="control rate, 1..250 Hz (default 100)")

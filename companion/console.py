@@ -43,6 +43,13 @@ def number(lo: float, hi: float, kind=float, unit: str = ""):
 baud_rate = number(50, 10_000_000, int, "bit/s")      # a serial link's --baud
 
 
+def name_or_file(text: str) -> str:
+    """An argparse type: a config name or file, not empty (argparse then names the option)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty, expected a name or a TOML file")
+    return text
+
+
 def one_line(text: str) -> str:
     return " ".join(str(text).split())
 

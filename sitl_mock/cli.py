@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from companion.config import ConfigError
-from companion.console import EXIT_USAGE, Parser, UsageError, number, run
+from companion.console import EXIT_USAGE, Parser, UsageError, name_or_file, number, run
 from sitl_mock.disturbance import MODELS, Gust
 from sitl_mock.vehicle import load_vehicle
 
@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "0 = nowhere)")
     p.add_argument("--remote-host", type=_host, default="127.0.0.1", help="host the links send to until latched")
     p.add_argument("--bind", type=_host, default="0.0.0.0", help="address the links bind to")
-    p.add_argument("--vehicle", default="default",
+    p.add_argument("--vehicle", type=name_or_file, default="default",
                    help="vehicle file or preset: default (PX4's SIH quad as measured) or paper (the paper's ideal)")
     p.add_argument("--disturbance", choices=MODELS, default="paper", help="disturbance model (default paper)")
     p.add_argument("--wind", type=wind_force, default=(0.0, 0.0, 0.0), metavar="FX,FY,FZ",

@@ -162,6 +162,17 @@ def test_empty_file_and_preset_names_are_refused_by_name_not_taken_for_the_folde
         load_mission(" ")
 
 
+
+@pytest.mark.parametrize("program, option", [("companion.cli", "--config"), ("companion.cli", "--mission"),
+                                             ("sitl_mock", "--vehicle")])
+def test_an_empty_file_or_name_option_is_refused_by_its_name(tmp_path, program, option):
+    proc = subprocess.run([sys.executable, "-m", program, "--connect", "udpout:127.0.0.1:9", option, ""]
+                          if program == "companion.cli" else [sys.executable, "-m", program, option, ""],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert f"argument {option}: empty, expected a name or a TOML file" in proc.stderr
+
+
 @pytest.mark.parametrize("program", [["companion.cli", "--connect", "/dev/ttyS0"],
                                      ["companion.mocap_cli", "run", "--connect", "/dev/ttyS0",
                                       "--source", "udp:127.0.0.1:5005"]])
