@@ -216,3 +216,17 @@ def test_a_baseline_table_in_a_companion_file_says_where_its_gains_live(tmp_path
     path.write_text("[cascade]\nxy_p = 1.0\n" + (REPO / "config" / "companion.toml").read_text())
     with pytest.raises(ConfigError, match=r"\[cascade\]: a companion file overlays only \[msmc\]"):
         load_settings(path)
+
+
+@pytest.mark.parametrize("argv, line", [
+    (["--companion-args", "--connect udpin:127.0.0.1:5"], "--companion-args: --connect is set by companion-fly-mock"),
+    (["--companion-args=--yes --log-dir=elsewhere"], "--companion-args: --log-dir is set by companion-fly-mock"),
+    (["--out", "/proc/no_such_folder"], "--out '/proc/no_such_folder': cannot write there"),
+])
+def test_fly_mock_refuses_what_it_would_ignore_or_find_out_late(tmp_path, argv, line):
+    """Before, a --connect in --companion-args was overridden without a word, and an unwritable --out
+    failed after the flight."""
+    proc = subprocess.run([sys.executable, str(REPO / "tools" / "fly_mock.py"), *argv], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and line in proc.stderr, proc.stderr
+    assert "mock" not in proc.stdout          # nothing flew

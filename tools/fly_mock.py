@@ -25,7 +25,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 from companion.config import CONFIG_DIR
-from companion.console import Parser, UsageError, number, run
+from companion.console import Parser, UsageError, number, run, writable_dir
 
 
 def companion_config(path: Path, msmc: str = "", base: Path | None = None, flight_gains: bool = True) -> Path:
@@ -238,6 +238,12 @@ def _main(argv) -> int:
     from companion import cli
     from companion.mission import load_mission
     from sitl_mock.cli import build_parser as mock_parser
+    for option in ("--connect", "--mission", "--log-dir"):        # the flight sets these itself
+        if any(arg == option or arg.startswith(option + "=") for arg in companion_args):
+            raise UsageError(f"--companion-args: {option} is set by {PROG} (use its own --connect udpin|udpout, "
+                             f"--mission, --out)")
+    if args.out is not None:
+        writable_dir(args.out, "--out")
     load_mission(args.mission)                 # bad input: one line here, before any process starts
     mock_parser().parse_args(mock_args)
     cli.build_parser().parse_args(["--connect", "udpin:127.0.0.1:0", *companion_args])
