@@ -33,12 +33,13 @@ TABLES = "companion._kernels_tables"       # written beside it: sources, variant
 
 
 def kernel_files() -> dict[str, str]:
-    """Repository-relative path -> SHA-256 of every source file that defines kernels."""
+    """Repository-relative path -> SHA-256 of every source file that defines kernels, and of this one (its
+    ``_exercise`` decides which kernels get an export)."""
     out = {}
     for package in PACKAGES:
         for path in sorted((ROOT / package).glob("*.py")):
             data = path.read_bytes()
-            if MARKER.encode() in data and path.name != "jit.py":
+            if MARKER.encode() in data or path == Path(__file__).resolve():
                 out[f"{package}/{path.name}"] = hashlib.sha256(data).hexdigest()
     return out
 
@@ -177,6 +178,7 @@ def _exercise() -> None:
     for vehicle_name in ("default", "paper"):
         vehicle = load_vehicle(vehicle_name)
         server.warm_up(vehicle)
+        Disturbance("none", turbulence=1.0, seed=1, duration=1.0)           # the Dryden filters
         for model in MODELS:
             plant = Plant(vehicle, Disturbance(model))
             x = plant.initial_state((0.0, 0.0, -1.0))

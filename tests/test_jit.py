@@ -122,6 +122,7 @@ def seen(frame, event, arg):
     if event == "call" and frame.f_code in jit.INLINED:
         ran.add(frame.f_code.co_qualname)
 sys.setprofile(seen)
+Disturbance("none", turbulence=1.0, seed=2, duration=2.0)
 server.fs.command_mode(0.0, Mode.POSCTL)
 for _ in range(50):
     server.tick()
@@ -139,8 +140,9 @@ print(sorted(ran))
 @needs_build
 def test_every_kernel_called_from_python_runs_compiled():
     """A kernel the build records no call for is compiled only into other kernels; called from Python it
-    runs as plain Python (the mock's motor lag did, at 250 Hz, until the build exercised it). The mock's
-    ticks, the in-process flights and the companion's control step are watched."""
+    runs as plain Python (the mock's motor lag did, at 250 Hz, until the build exercised it; the Dryden
+    filters did, 6 s for an hour of turbulence). The mock's ticks, the turbulence, the in-process flights
+    and the companion's control step are watched."""
     done = subprocess.run([sys.executable, "-c", PYTHON_CALLS], cwd=REPO, capture_output=True, text=True,
                           timeout=600, env=dict(os.environ, MSMC_JIT="0"))
     assert done.returncode == 0, done.stderr[-2000:]
