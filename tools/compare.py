@@ -686,9 +686,10 @@ def parse_args(argv):
     unknown = [c for c in args.controllers if c not in VARIANTS]
     if unknown:
         p.error(f"unknown controller {unknown[0]!r} (known: {', '.join(VARIANTS)})")
-    args.paths = ["inprocess"] if args.quick else [x for x in args.paths.split(",") if x]
-    if any(x not in PATHS for x in args.paths) or not args.paths:
-        p.error(f"--paths: expected names of {', '.join(PATHS)}, got {','.join(args.paths) or 'none'!r}")
+    paths = [x for x in args.paths.split(",") if x]
+    if any(x not in PATHS for x in paths) or not paths:
+        p.error(f"--paths: expected names of {', '.join(PATHS)}, got {','.join(paths) or 'none'!r}")
+    args.paths = ["inprocess"] if args.quick else paths
     if not args.missions or not args.controllers:
         p.error("--missions and --controllers need at least one name each")
     for name in args.missions + [args.sweep_mission]:
