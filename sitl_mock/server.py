@@ -47,6 +47,8 @@ LANDED_NAMES = {1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 LEAN_TELEMETRY = frozenset(ID[name] for name in (
     "ODOMETRY", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "HEARTBEAT", "EXTENDED_SYS_STATE", "SYS_STATUS",
     "ATTITUDE_TARGET", "BATTERY_STATUS"))
+EULER_TELEMETRY = LEAN_TELEMETRY | {ID["ATTITUDE"]}      # ... and the Euler angles
+LEAN, EULER, FULL = 0, 1, 2                             # what a snapshot holds (``_snapshot``)
 
 
 @dataclass
@@ -181,22 +183,24 @@ class MockServer:
             self.log(f"LANDED_STATE {LANDED_NAMES[fs.landed_state]}")
         self._last_report = state
 
-    def _snapshot(self, full: bool = True) -> Telemetry:
-        """PX4's estimate (the estimator's latest step); ``full``: also the Euler angles, the geodetic
-        position and the IMU with SIH's noise (``LEAN_TELEMETRY`` messages need none of them)."""
+    def _snapshot(self, level: int = FULL) -> Telemetry:
+        """PX4's estimate (the estimator's latest step); from ``EULER`` on also the Euler angles, with ``FULL``
+        the geodetic position and the IMU with SIH's noise too (``LEAN_TELEMETRY`` messages need none of
+        them, ``EULER_TELEMETRY`` only the angles)."""
         tm, x, est = self.telemetry, self.x, self.x_est
         tm.omega = est[10:13].copy()
         tm.pos = est[1:4].copy()
         tm.vel = est[4:7].copy()
         tm.q = mrp_to_quat(est[7:10])
-        if full:
+        if level >= EULER:
+            tm.euler = quat_to_euler(tm.q)
+        if level == FULL:
             r = mrp_to_dcm(x[7:10])
             accel_ned = (x[4:7] - self.prev_vel) / TICK
             accel_ned[2] -= self.vehicle.body.gravity
             tm.accel_body = r.T @ accel_ned + self.estimator.accel_noise
             tm.gyro_raw = self.estimator.raw_gyro.copy()
             tm.mag_body = r.T @ MAG_NED
-            tm.euler = quat_to_euler(tm.q)
             tm.geodetic = self._geodetic(tm.pos)
         return tm
 
@@ -316,16 +320,16 @@ class MockServer:
         return True
 
     def _emit_telemetry(self) -> None:
-        tm, full = None, False
+        tm, level = None, -1
         for link in self.links:
             if link.silent:
                 continue
             due = self.streams[link.name].due(self.t)
             if not due:
                 continue
-            if tm is None or (not full and not LEAN_TELEMETRY.issuperset(due)):
-                full = not LEAN_TELEMETRY.issuperset(due)
-                tm = self._snapshot(full)
+            need = LEAN if LEAN_TELEMETRY.issuperset(due) else EULER if EULER_TELEMETRY.issuperset(due) else FULL
+            if need > level:
+                tm, level = self._snapshot(need), need
             for mid in due:
                 self._send_message(link, mid, tm)
 
