@@ -18,7 +18,7 @@ demo: setup
 	$(PY) tools/demo.py --out demo_output
 
 test: setup
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 bench: setup
 	$(PY) tools/bench.py

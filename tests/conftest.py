@@ -12,6 +12,18 @@ from mavlink_helpers import start_mock
 REPO = Path(__file__).resolve().parent.parent
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under ``--dist loadgroup`` (``make test``) the tests spread over the workers one by one, except those
+    that share a module-scoped fixture (a flight, a PX4, a fresh venv), which stay on one worker so that
+    the fixture is set up once, and the real-PX4 modules, each on one worker as a whole (PX4 runs in real
+    time: no more of them at once than before)."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        shared = info is not None and any(d.scope == "module" for defs in info.name2fixturedefs.values() for d in defs)
+        if shared or item.module.__name__.startswith("test_px4_"):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
 @pytest.fixture
 def mock_factory():
     """``mock_factory(*cli_args, instance=N) -> MockHandle``; every mock is stopped after the test."""
