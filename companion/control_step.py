@@ -17,15 +17,34 @@ import numpy as np
 
 from companion.controllers import Controller, model_mass
 from companion.flight import ErrorStats, FlightSequence, SetpointKind
-from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, ControlRecord
+from companion.flightlog import CONTROL_ARRAY_ID, CONTROL_ARRAY_NAME, CONTROL_INDEX, ControlRecord
 from companion.predictor import StatePredictor
 from companion.settings import CompanionConfig
-from companion.state import VehicleState
+from companion.state import Signals, VehicleState
 from companion.system import AutopilotStatus, TimeSync
 
 LATENCY_SAMPLES = 1 << 16
 MAX_AUTO_HORIZON_S = 0.2   # a longer measured horizon is not trusted as latency
 GRAVITY = 9.81
+# The controller's internal signals the control record holds (companion.flightlog.CONTROL_LAYOUT).
+RECORDED_SIGNALS = ("sigma_d", "s1", "s2", "s3", "s4", "m_hat", "xi_hat", "omega_d", "d_hat", "kv_hat")
+
+
+def signal_copy(layout: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(indices into a Signals' values, indices into the control record) of the ``RECORDED_SIGNALS`` in
+    ``layout`` (a Signals layout: name -> int or slice)."""
+    source, target = [], []
+    for name in RECORDED_SIGNALS:
+        if name not in layout:
+            continue
+        index = layout[name]
+        src = [index] if isinstance(index, int) else list(range(index.start, index.stop))
+        dst = list(range(CONTROL_INDEX[name].start, CONTROL_INDEX[name].stop))
+        if len(src) != len(dst):
+            raise ValueError(f"signal {name!r} has {len(src)} values, the control record {len(dst)}")
+        source += src
+        target += dst
+    return np.array(source, dtype=np.intp), np.array(target, dtype=np.intp)
 
 
 class ControlStep:
@@ -50,6 +69,7 @@ class ControlStep:
         self.last_error = math.nan
         self.saturated = False
         self.record = ControlRecord()
+        self._signals_layout, self._signals_copy = None, None
         self.omega_c = np.zeros(3)
         self.stats = ErrorStats()
         # The adaptive estimates before the landing met the ground, restored at touch-down: while the
@@ -175,6 +195,19 @@ class ControlStep:
         rec.set("vel_d", ref.velocity)
         rec.set("yaw_d", ref.yaw)
 
+    def _record_signals(self, signals) -> None:
+        """The controller's signals that the record has a field for (``RECORDED_SIGNALS``) into it; those it
+        lacks stay NaN. The MSMC's come as one array with a fixed layout: one indexed copy per step."""
+        data = self.record.data
+        if not isinstance(signals, Signals):
+            for name in RECORDED_SIGNALS:
+                data[CONTROL_INDEX[name]] = signals.get(name, math.nan)
+            return
+        if signals.layout is not self._signals_layout:
+            self._signals_layout, self._signals_copy = signals.layout, signal_copy(signals.layout)
+        source, target = self._signals_copy
+        data[target] = signals.values[source]
+
     def _control(self, t: float, state: VehicleState, flight: FlightSequence) -> float:
         """The controller's setpoint into ``omega_c``; returns the normalised thrust."""
         ref = flight.reference(t)
@@ -202,8 +235,7 @@ class ControlStep:
         self._track(state, ref, flight)
         rec = self.record
         rec.set("horizon_ms", horizon * 1e3)
-        for name in ("sigma_d", "s1", "s2", "s3", "s4", "m_hat", "xi_hat", "omega_d", "d_hat", "kv_hat"):
-            rec.set(name, out.signals.get(name, math.nan))
+        self._record_signals(out.signals)
         rec.set("T_d", out.thrust)
         rec.set("saturated", float(self.saturated))
         return thrust

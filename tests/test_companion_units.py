@@ -590,3 +590,28 @@ def test_px4_mode_numbers_are_pymavlinks():
                       ("MISSION", px4.SUB_MISSION), ("RTL", px4.SUB_RTL), ("LAND", px4.SUB_LAND),
                       ("FOLLOW_TARGET", px4.SUB_FOLLOW_TARGET)):
         assert getattr(mavutil, f"PX4_CUSTOM_SUB_MODE_AUTO_{name}") == sub and px4.AUTO_SUB_MODE_NAMES[sub] == name
+
+
+def test_the_record_takes_each_controller_signal_by_name():
+    """The MSMC's signals go into the control record by one indexed copy; each lands in its named field,
+    and a baseline's dict (no d_hat, kv_hat) leaves the fields it lacks NaN."""
+    from companion.control_step import RECORDED_SIGNALS, ControlStep
+    from companion.controllers import companion_controller
+    from companion.flightlog import CONTROL_INDEX
+    from companion.state import Reference
+    cfg, gains = load_settings()
+    for name in ("msmc", "cascade"):
+        controller = companion_controller(name, gains)
+        out = controller.step(0.01, VehicleState(np.array([0.1, -0.2, -1.0]), np.array([0.3, 0.0, -0.1]),
+                                                 np.array([0.01, 0.02, 0.03]), np.array([0.1, -0.1, 0.05])),
+                              Reference.hold([0.0, 0.0, -1.5]), False)
+        step = ControlStep(controller, cfg, 100.0, TimeSync())
+        step.record.clear()
+        step._record_signals(out.signals)
+        for field in RECORDED_SIGNALS:
+            got = step.record.data[CONTROL_INDEX[field]]
+            if field in out.signals:
+                np.testing.assert_array_equal(got, np.atleast_1d(out.signals[field]), err_msg=f"{name} {field}")
+            else:
+                assert np.isnan(got).all(), (name, field)
+        assert name != "msmc" or all(field in out.signals for field in RECORDED_SIGNALS)
