@@ -34,8 +34,10 @@ KERNELS = _current_kernels()
 class BuildPyWithKernels(build_py):
     def run(self):
         super().run()
-        if KERNELS is not None:
-            self.copy_file(str(KERNELS), str(Path(self.build_lib) / "companion" / KERNELS.name))
+        if KERNELS is not None and not getattr(self, "editable_mode", False):    # editable: used in place
+            target = Path(self.build_lib) / "companion"
+            self.mkpath(str(target))
+            self.copy_file(str(KERNELS), str(target / KERNELS.name))
 
 
 class KernelsDistribution(Distribution):
