@@ -47,6 +47,7 @@ UNKNOWN_ID = "unknown message id"    # framed, but not in the common dialect (CR
 BAD_FLAGS = "unsupported flags"      # MAVLink 2 incompatibility flags other than signing
 UNDECODABLE = "undecodable"          # CRC right, payload rejected by the decoder
 DROP_KINDS = (NOT_MAVLINK, TRUNCATED, BAD_CRC, UNKNOWN_ID, BAD_FLAGS, UNDECODABLE)
+MAX_UNKNOWN_IDS = 64
 
 
 class Decoded:
@@ -190,7 +191,8 @@ class Parser:
     def __init__(self, stream: bool = False):
         self.stream = stream
         self.counts = dict.fromkeys(DROP_KINDS, 0)
-        self.unknown_ids: dict[int, int] = {}         # frames of ids outside the common dialect, by id
+        self.unknown_ids: dict[int, int] = {}         # frames of ids outside the common dialect, by id (the
+                                                      # first MAX_UNKNOWN_IDS ids; hostile input cannot grow it)
         self.frames = 0
         self._rest = b""
 
@@ -233,7 +235,9 @@ class Parser:
             extra = CRC_EXTRA.get(msg_id)
             if extra is None:
                 counts[UNKNOWN_ID] += 1
-                self.unknown_ids[msg_id] = self.unknown_ids.get(msg_id, 0) + 1
+                unknown = self.unknown_ids
+                if msg_id in unknown or len(unknown) < MAX_UNKNOWN_IDS:
+                    unknown[msg_id] = unknown.get(msg_id, 0) + 1
                 i = end
                 continue
             body_end = i + header + length

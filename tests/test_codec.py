@@ -128,6 +128,11 @@ def test_parser_counts_each_kind_and_keeps_the_good_frames():
     c = parser.counts
     assert c[codec.TRUNCATED] == 1 and c[codec.BAD_CRC] == 1 and c[codec.UNKNOWN_ID] == 1
     assert parser.unknown_ids == {0xFFFF: 1}
+    for msg_id in range(0xFF0000, 0xFF0000 + 3 * codec.MAX_UNKNOWN_IDS):     # hostile: every frame a new id
+        frame = bytearray(unknown)
+        frame[7:10] = msg_id.to_bytes(3, "little")
+        parser.feed(bytes(frame))
+    assert len(parser.unknown_ids) == codec.MAX_UNKNOWN_IDS and parser.counts[codec.UNKNOWN_ID] == 1 + 3 * codec.MAX_UNKNOWN_IDS
     assert c[codec.BAD_FLAGS] == 1 and c[codec.NOT_MAVLINK] >= 4
     # A datagram parser never carries a cut-off frame into the next datagram.
     assert [m[0] for m in parser.feed(hb[7:] + hb)] == [0]
