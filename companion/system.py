@@ -257,8 +257,8 @@ class Telemetry:
     def _accept(self, t: float, pos, vel, q, omega, resets: int = 0) -> bool:
         if not t > self.time:
             return self._reject("old timestamp")
-        isfinite = math.isfinite
-        if not all(isfinite(v) for v in (*pos, *vel, *q, *omega)):
+        # Wire fields are float32: a sum of them cannot overflow, so it is finite exactly when each one is.
+        if not math.isfinite(sum((*pos, *vel, *q, *omega))):
             return self._reject("not finite")
         q0, q1, q2, q3 = q
         qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)

@@ -84,7 +84,11 @@ def test_telemetry_accepts_and_rejects():
     assert not tm.update(_odometry(1_020_000, q=(0.5, 0.0, 0.0, 0.0)))
     assert not tm.update(_odometry(1_030_000, vel=(100.0, 0, 0)))
     assert not tm.update(_odometry(1_040_000, rates=(0, 0, 100.0)))
-    assert tm.rejected_total == 5 and tm.accepted == 1
+    assert not tm.update(_odometry(1_041_000, vel=(math.inf, -math.inf, 0)))   # infinities that cancel
+    assert not tm.update(_odometry(1_042_000, rates=(0, -math.inf, 0)))
+    assert not tm.update(_odometry(1_043_000, q=(1.0, 0.0, 0.0, math.nan)))
+    assert tm.rejected["not finite"] == 4
+    assert tm.rejected_total == 8 and tm.accepted == 1
     assert tm.update(_odometry(1_050_000, pos=(1.0, 2.0, -3.0)))
     assert tm.state.position.tolist() == [1.0, 2.0, -3.0]
 
