@@ -3,7 +3,7 @@
 pymavlink's generic per-message path costs 8-17 us to pack or parse a message and about 45 us
 per datagram through ``mavutil``'s receive loop; in lockstep that was most of the work per
 control period on both sides. Here each hot message gets a packer and a parser generated
-once, at import, from pymavlink's own message tables (field order, types, array lengths,
+once, on first use, from pymavlink's own message tables (field order, types, array lengths,
 CRC_EXTRA), running on precompiled ``struct`` layouts and a compiled CRC (fastcrc, which
 pymavlink uses too): about 2 us each. pymavlink remains the reference: the tests compare
 every frame packed here with pymavlink's bytes and every message parsed here with
@@ -167,15 +167,28 @@ def _make_decoder(cls):
 
 # The hot messages: sent (PACKED) or received (PARSED) at the control rate by the companion or the mock,
 # those received at stream rates (PX4's 10 Hz and 5 Hz streams, commands, TIMESYNC), and the test peers'
-# (ATTITUDE at up to 250 Hz, SIH's ground truth HIL_STATE_QUATERNION).
+# (ATTITUDE at up to 250 Hz, SIH's ground truth HIL_STATE_QUATERNION), and the rest of PX4's periodic onboard
+# streams, which pymavlink decodes 10-20 times slower.
 PACKED = (mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_set_attitude_target_message,
           mavlink2.MAVLink_debug_float_array_message)
 PARSED = PACKED + tuple(getattr(mavlink2, f"MAVLink_{name}_message") for name in (
     "heartbeat", "timesync", "extended_sys_state", "distance_sensor", "gps_raw_int", "sys_status",
     "command_long", "command_ack", "attitude_target", "local_position_ned", "attitude_quaternion",
-    "attitude", "hil_state_quaternion"))
+    "attitude", "hil_state_quaternion", "altitude", "vfr_hud", "position_target_local_ned", "servo_output_raw",
+    "global_position_int", "highres_imu", "system_time", "battery_status", "home_position", "estimator_status"))
 PACK = {cls.id: packer(cls.msgname) for cls in PACKED}
-_PARSE = {cls.id: _make_decoder(cls)[1] for cls in PARSED}
+_PARSED_BY_ID = {cls.id: cls for cls in PARSED}
+_PARSE: dict[int, object] = {}
+
+
+def _parser(msg_id: int):
+    """The generated parser of PARSED message ``msg_id``, built on first use (a process sees few of them);
+    None for the other messages."""
+    cls = _PARSED_BY_ID.get(msg_id)
+    if cls is None:
+        return None
+    parse = _PARSE[msg_id] = _make_decoder(cls)[1]
+    return parse
 pack_odometry = PACK[mavlink2.MAVLINK_MSG_ID_ODOMETRY]
 pack_set_attitude_target = PACK[mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET]
 pack_debug_float_array = PACK[mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY]
@@ -280,7 +293,7 @@ class Decoder:
             seq, sysid, compid = frame[4], frame[5], frame[6]
         else:
             seq, sysid, compid = frame[2], frame[3], frame[4]
-        parse = _PARSE.get(msg_id)
+        parse = _PARSE.get(msg_id) or _parser(msg_id)
         if parse is not None:
             return parse(frame[header:header + frame[1]], seq, sysid, compid, frame)
         try:
