@@ -27,7 +27,7 @@ from sitl_mock.estimator import Estimator
 from sitl_mock.flight_stack import FlightStack, Mode, mode_from_px4
 from sitl_mock.params import SIH_PARAMS, Parameters, vehicle_from_values, vehicle_values
 from sitl_mock.plant import Plant
-from sitl_mock.streams import Streams
+from sitl_mock.streams import Streams, us
 from sitl_mock.vehicle import Vehicle
 
 TICK = 0.002
@@ -35,6 +35,7 @@ FLIGHT_STACK_EVERY = 2
 FLIGHT_STACK_DT = TICK * FLIGHT_STACK_EVERY
 LOCKSTEP_SPIN = 0.0       # s of busy polling for the setpoint before blocking: any spin starved the loaded 2-core machine
 PHYSICS_DT = 0.001
+PHYSICS_PER_TICK = int(round(TICK / PHYSICS_DT))
 EARTH_RADIUS = 6371000.0
 TURBULENCE_PERIOD_S = 1800.0   # the turbulence repeats after this (or the run's duration)
 MAG_NED = np.array((0.21, 0.015, 0.43))
@@ -321,10 +322,12 @@ class MockServer:
 
     def _emit_telemetry(self) -> None:
         tm, level = None, -1
+        now_us = us(self.t)
         for link in self.links:
-            if link.silent:
+            streams = self.streams[link.name]
+            if now_us < streams.earliest or link.silent:
                 continue
-            due = self.streams[link.name].due(self.t)
+            due = streams.due(self.t)
             if not due:
                 continue
             need = LEAN if LEAN_TELEMETRY.issuperset(due) else EULER if EULER_TELEMETRY.issuperset(due) else FULL
@@ -495,15 +498,17 @@ class MockServer:
             self.vehicle = self.vehicle.with_mass(mass)
             self.plant.set_vehicle(self.vehicle)
             self.log(f"MASS {mass:g} kg")
-        if self.k % FLIGHT_STACK_EVERY == 0:
+        stack_step = self.k % FLIGHT_STACK_EVERY == 0
+        if stack_step:
             self.x_est = self.estimator.update(self.x)
             self.rotor_cmd = self.fs.step(self.t, FLIGHT_STACK_DT, self.x_est, self._range_distance())
             self.x[13:17] = self.plant.motor_step(self.x[13:17], self.rotor_cmd, FLIGHT_STACK_DT)
         self.prev_vel = self.x[4:7].copy()
-        self.x = self.plant.advance_held(self.x, self.x[13:17], PHYSICS_DT, int(round(TICK / PHYSICS_DT)))
+        self.x = self.plant.advance_held(self.x, self.x[13:17], PHYSICS_DT, PHYSICS_PER_TICK)
         self.k += 1
         self.t = self.k * TICK
-        self._report()
+        if stack_step:                  # only the flight stack and the input handling change what it reports
+            self._report()
         self._emit_telemetry()
         for link in self.links:
             if link.outbox:
@@ -567,7 +572,7 @@ class MockServer:
             if lag:
                 self._hold_setpoints(hold_from_ms)
             received = consumed
-            readable = None
+            readable = self._first_wait(spin_until, deadline) if wait else None
             while wait:
                 self.poll_input(readable)
                 now = time.monotonic()
@@ -589,6 +594,15 @@ class MockServer:
             consumed = received
             for _ in range(ticks_per_period):
                 self.tick()
+
+    def _first_wait(self, spin_until: float, deadline: float) -> list | None:
+        """The links readable at a period's start, after waiting for one as the period's waits do (serial
+        lockstep: the answer to the telemetry just sent cannot be there yet); None, to poll all of them, while
+        a link holds delayed messages."""
+        if any(link.inbox for link in self.links):
+            return None
+        now = time.monotonic()
+        return self.wait(0.0 if now < spin_until else deadline - now)
 
     def _hold_setpoints(self, stamp_ms: float, trailing: bool = False) -> None:
         """Let the links hand over only setpoints stamped before ``stamp_ms`` [ms] and what came before

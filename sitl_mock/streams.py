@@ -37,7 +37,8 @@ HEARTBEAT_ID = MSG_IDS["HEARTBEAT"]
 MAX_RATE_HZ = 1000.0
 
 
-def _us(t: float) -> int:
+def us(t: float) -> int:
+    """Simulation time ``t`` [s] in whole microseconds."""
     return int(round(t * 1e6))
 
 
@@ -52,13 +53,13 @@ class Streams:
         self.defaults = {MSG_IDS[n]: 1.0 / hz for n, hz in MODE_RATES[mode].items()}
         self.defaults[HEARTBEAT_ID] = 1.0
         self.intervals: dict[int, float] = dict(self.defaults)
-        self._step_us = {mid: max(_us(interval), 1) for mid, interval in self.intervals.items()}
-        self.next_due: dict[int, int] = {mid: _us(now) for mid in self.intervals}
-        self.earliest = _us(now)
+        self._step_us = {mid: max(us(interval), 1) for mid, interval in self.intervals.items()}
+        self.next_due: dict[int, int] = {mid: us(now) for mid in self.intervals}
+        self.earliest = us(now)
 
     def due(self, now: float) -> list[int]:
         """Message ids due at ``now`` [s]; schedules their next emission."""
-        now_us = _us(now)
+        now_us = us(now)
         if now_us < self.earliest:
             return []
         out = []
@@ -89,8 +90,8 @@ class Streams:
             else:
                 interval = max(interval_us * 1e-6, 1.0 / MAX_RATE_HZ)
             self.intervals[msg_id] = interval
-            self._step_us[msg_id] = step = max(_us(interval), 1)
-            now_us = _us(now)
+            self._step_us[msg_id] = step = max(us(interval), 1)
+            now_us = us(now)
             self.next_due[msg_id] = now_us + step if msg_id not in self.next_due else min(
                 self.next_due[msg_id], now_us + step)
         self.earliest = min(self.next_due.values(), default=math.inf)
