@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from mavlink_helpers import REPO
 
-from companion.tools.record_px4_traces import Flight, fly_mock
+from companion.tools.record_px4_traces import MOCK_STEP_REPEATS, STEP_REPEATS, Flight, fly_mock
 
 DATA = REPO / "tests" / "data"
 HEARTBEAT_PERIOD = 1.0
@@ -36,10 +36,11 @@ def fly(name: str, seed: int = 1) -> tuple[Flight, dict]:
     return fly_mock(name, seed=seed)
 
 
-def spread_tolerance(each: list[float], margin: float) -> float:
-    """3 standard errors of the difference of two means of len(each) steps with PX4's spread, plus ``margin``."""
+def spread_tolerance(each: list[float], margin: float, other_steps: int) -> float:
+    """3 standard errors of the difference of the mean of PX4's steps ``each`` and a mean of ``other_steps``
+    steps with PX4's spread, plus ``margin``."""
     values = np.array([v for v in each if math.isfinite(v)])
-    return 3.0 * math.sqrt(2.0) * float(np.std(values, ddof=1)) / math.sqrt(values.size) + margin
+    return 3.0 * float(np.std(values, ddof=1)) * math.sqrt(1.0 / values.size + 1.0 / other_steps) + margin
 
 
 def test_climb_at_fixed_thrust_matches_px4():
@@ -62,17 +63,18 @@ def test_rate_steps_match_px4s_closed_rate_loop():
 
     Per axis, the times to 10 % and 50 %, the 10-90 % rise time and the overshoot of the mean
     response. Tolerance: 3 standard errors of the difference (from the spread of PX4's single
-    steps) plus 15 % of PX4's figure for the model (0.03 on the overshoot): the mock runs PX4's
-    laws on SIH's dynamics at SIH's 250 Hz, but its D term's filter is first order.
+    steps; the mock flies half as many) plus 15 % of PX4's figure for the model (0.03 on the overshoot):
+    the mock runs PX4's laws on SIH's dynamics at SIH's 250 Hz, but its D term's filter is first order.
     """
     ref = px4("rate_steps")["figures"]
     _, fig = fly("rate_steps")
     for axis in ("roll", "pitch", "yaw"):
         want, got = ref[axis], fig[axis]
+        assert got["steps"] == want["steps"] * MOCK_STEP_REPEATS // STEP_REPEATS, (axis, got["steps"])
         keys = ("t10_s", "t50_s", "final") if axis == "yaw" else ("t10_s", "t50_s", "rise_10_90_s", "overshoot")
         for key in keys:
             margin = 0.03 if key in ("overshoot", "final") else 0.15 * abs(want[key])
-            tol = spread_tolerance(want["each"][key], margin)
+            tol = spread_tolerance(want["each"][key], margin, got["steps"])
             assert got[key] == pytest.approx(want[key], abs=tol), (axis, key, got[key], want[key], tol)
 
 

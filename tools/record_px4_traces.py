@@ -53,9 +53,14 @@ OFFBOARD, HOLD, LAND = 393216, 50593792, 100925440
 ON_GROUND, IN_AIR, LANDING = 1, 2, 4
 STREAM_RATES = {"ODOMETRY": 100.0, "ATTITUDE": 250.0, "ATTITUDE_TARGET": 250.0, "HIGHRES_IMU": 250.0,
                 "SERVO_OUTPUT_RAW": 100.0}
-# On the mock only what the figures use, and the other fast streams slowed: fewer datagrams per frame.
-MOCK_STREAM_RATES = {"ODOMETRY": 100.0, "ATTITUDE": 250.0, "ATTITUDE_TARGET": 50.0, "HIGHRES_IMU": 1.0,
-                     "ATTITUDE_QUATERNION": 1.0, "GLOBAL_POSITION_INT": 1.0, "LOCAL_POSITION_NED": 1.0}
+# On the mock only what the figures use at their rates (ATTITUDE's body rates at 250 Hz only where figures
+# read them), the other streams of the onboard link slowed to 1 Hz: fewer datagrams per frame. Kept at
+# PX4's rate: HEARTBEAT and EXTENDED_SYS_STATE (the events), STATUSTEXT and COMMAND_ACK (not streamed).
+MOCK_STREAM_RATES = {"ODOMETRY": 100.0, "ATTITUDE": 1.0, "ATTITUDE_TARGET": 50.0, **dict.fromkeys((
+    "HIGHRES_IMU", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "TIMESYNC", "ALTITUDE",
+    "POSITION_TARGET_LOCAL_NED", "SERVO_OUTPUT_RAW", "VFR_HUD", "GPS_RAW_INT", "DISTANCE_SENSOR", "SYS_STATUS"),
+    1.0)}
+MOCK_ATTITUDE_HZ = {"rate_steps": 250.0, "hover": 250.0}
 RECORDED_PARAMS = ("SIH_", "MC_", "IMU_", "MPC_", "COM_DISARM", "COM_SPOOLUP", "COM_OF_LOSS_T", "LNDMC_",
                    "CA_ROTOR_COUNT", "THR_MDL_FAC", "EKF2_GPS_", "EKF2_HGT_REF", "SENS_EN_", "MIS_TAKEOFF_ALT",
                    "RTL_RETURN_ALT")
@@ -349,7 +354,7 @@ def hover_thrust_of(f: Flight, seconds: float = 2.0) -> float:
     return float(np.mean(recent[:, 4]))
 
 
-def rate_steps_script(f: Flight):
+def rate_steps_script(f: Flight, repeats: int = STEP_REPEATS):
     yield from arm_offboard(f)
     yield from climb_to(f, -10.0)
     x, y = f.odometry.x, f.odometry.y
@@ -358,7 +363,7 @@ def rate_steps_script(f: Flight):
     f.mark(f"hover_thrust {hover:.4f}")
     for axis in (0, 1, 2):
         size = YAW_STEP if axis == 2 else ROLL_PITCH_STEP
-        for rep in range(2 * STEP_REPEATS):
+        for rep in range(2 * repeats):
             sign = 1.0 if rep % 2 == 0 else -1.0
             rates = np.zeros(3)
             yield from hold_for(f, 0.3, f.rates(thrust=hover))
@@ -423,6 +428,11 @@ EXPERIMENTS = {
 }
 SCRIPTS = {"climb": climb_script, "hover": hover_script, "rate_steps": rate_steps_script, "land": land_script,
            "offboard_land": offboard_land_script, "streams": streams_script}
+# The mock flies the same scripts, shortened where its test does not need the whole: half the rate steps (the
+# test's tolerance is the standard error of the difference of the two means), no stream count after the hover.
+MOCK_STEP_REPEATS = STEP_REPEATS // 2
+MOCK_SCRIPTS = {**SCRIPTS, "rate_steps": lambda f: rate_steps_script(f, MOCK_STEP_REPEATS),
+                "hover": lambda f: hover_script(f, stream_seconds=0.0)}
 
 
 # ------------------------------------------------------------------------------- figures
@@ -750,7 +760,7 @@ def record(name: str, out: Path, speed: float | None = None) -> Path:
 
 def fly_mock(name: str, mock_args=(), seed: int = 1) -> tuple[Flight, dict]:
     """Experiment ``name`` flown on sitl_mock in lockstep (default vehicle unless ``mock_args`` say
-    otherwise), with its truth from the mock's display link; (flight, figures)."""
+    otherwise) by its ``MOCK_SCRIPTS`` script, with its truth from the mock's display link; (flight, figures)."""
     from companion.tools.fly_mock import start_mock_process, stop_process
 
     # Where the script leaves periods without a setpoint (the default 30 Hz frames of "streams", the
@@ -763,8 +773,9 @@ def fly_mock(name: str, mock_args=(), seed: int = 1) -> tuple[Flight, dict]:
         with truth:
             f = Flight(f"udpout:127.0.0.1:{ports['onboard']}", 1, truth)
             try:
-                f.start({} if name == "streams" else MOCK_STREAM_RATES)
-                f.run(SCRIPTS[name])
+                f.start({} if name == "streams" else
+                        {**MOCK_STREAM_RATES, "ATTITUDE": MOCK_ATTITUDE_HZ.get(name, MOCK_STREAM_RATES["ATTITUDE"])})
+                f.run(MOCK_SCRIPTS[name])
                 return f, figures_of(name, f)
             finally:
                 f.close()
