@@ -231,21 +231,34 @@ def paper_gains(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def nominal_flight(tmp_path_factory, paper_gains):
+def one_lap(tmp_path_factory) -> str:
+    """The shipped circle, one lap instead of two: a reference that moves, so that a clock jump in
+    control would show as a tracking error."""
+    from companion.config import CONFIG_DIR
+    text = (CONFIG_DIR / "missions" / "circle.toml").read_text()
+    assert "laps = 2.0" in text
+    path = tmp_path_factory.mktemp("mission") / "circle_one_lap.toml"
+    path.write_text(text.replace("laps = 2.0", "laps = 1.0"))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def nominal_flight(tmp_path_factory, paper_gains, one_lap):
     work = tmp_path_factory.mktemp("nominal")
-    flight = fly("circle", ["--lockstep", *PAPER], ["--config", str(paper_gains)], log_dir=work / "logs")
+    flight = fly(one_lap, ["--lockstep", *PAPER], ["--config", str(paper_gains)], log_dir=work / "logs")
     flight.load_control()
     return flight
 
 
 @pytest.mark.parametrize("jump", [3600.0, -3600.0])
-def test_wall_clock_jump_mid_flight_changes_nothing_in_control(tmp_path, nominal_flight, paper_gains, jump):
+def test_wall_clock_jump_mid_flight_changes_nothing_in_control(tmp_path, nominal_flight, paper_gains, one_lap,
+                                                               jump):
     def jump_at_mission(proc, ports):
         assert wait_line(proc, r"phase: mission", []), "no mission phase"
         proc.send_signal(signal.SIGUSR1)
 
     program = (sys.executable, str(REPO / "tests" / "wall_clock_jump.py"), str(jump), "--")
-    flight = fly("circle", ["--lockstep", *PAPER], ["--config", str(paper_gains)], log_dir=tmp_path / "logs",
+    flight = fly(one_lap, ["--lockstep", *PAPER], ["--config", str(paper_gains)], log_dir=tmp_path / "logs",
                  during=jump_at_mission, program=program)
     assert flight.returncode == 0, flight.stdout + flight.stderr
     assert "wall clock jumped" in flight.stdout
