@@ -7,6 +7,9 @@ PY := $(VENV)/bin/python
 
 setup: $(VENV)/.installed
 	@$(PY) -m companion.jit ensure || echo "(the kernels run under numba's JIT instead)"
+	@# Bytecode for the checkout, as pip writes it for installed packages: every test spawns processes, and
+	@# under PYTHONDONTWRITEBYTECODE each of them would compile every module again (0.1-0.15 s of CPU each).
+	@$(PY) -m compileall -q companion sitl_mock tools tests config >/dev/null
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,8 +20,10 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(PY) tools/demo.py --out demo_output
 
+# Three workers on two cores: a lockstep flight leaves its core idle while its two processes wait for each
+# other's datagrams, and a third worker fills those gaps (tests/conftest.py keeps shared fixtures on one worker).
 test: setup
-	$(PY) -m pytest -q -n 2 --dist loadgroup
+	$(PY) -m pytest -q -n 3 --dist loadgroup
 
 bench: setup
 	$(PY) tools/bench.py
