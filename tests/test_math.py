@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from companion import mrp
 
@@ -16,8 +15,14 @@ def random_quats(n, near_pi=False):
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+def Rotation():
+    """scipy's Rotation, imported when a test needs it (scipy.spatial takes most of a second to load)."""
+    from scipy.spatial.transform import Rotation as rotation
+    return rotation
+
+
 def scipy_dcm(q_wxyz):
-    return Rotation.from_quat(np.roll(q_wxyz, -1)).as_matrix()  # scipy is x, y, z, w
+    return Rotation().from_quat(np.roll(q_wxyz, -1)).as_matrix()  # scipy is x, y, z, w
 
 
 QUATS = np.vstack([random_quats(200), random_quats(50, near_pi=True),
@@ -38,7 +43,7 @@ def test_mrp_matches_scipy_mrp_and_is_canonical():
     for q in QUATS:
         sigma = mrp.quat_to_mrp(q)
         assert np.linalg.norm(sigma) <= 1.0 + 1e-12
-        theirs = Rotation.from_quat(np.roll(q, -1)).as_mrp()
+        theirs = Rotation().from_quat(np.roll(q, -1)).as_mrp()
         if np.linalg.norm(theirs) > 1.0:
             theirs = -theirs / (theirs @ theirs)
         if abs(np.linalg.norm(sigma) - 1.0) > 1e-6:      # at exactly 180 deg both signs are canonical
@@ -94,7 +99,7 @@ def test_composition_agrees_with_matrix_products():
         ab = mrp.mrp_compose(a, b)
         assert np.linalg.norm(ab) <= 1.0 + 1e-12
         assert np.allclose(mrp.mrp_to_dcm(ab), mrp.mrp_to_dcm(a) @ mrp.mrp_to_dcm(b), atol=1e-9)
-        ref = (Rotation.from_quat(np.roll(qa, -1)) * Rotation.from_quat(np.roll(qb, -1))).as_matrix()
+        ref = (Rotation().from_quat(np.roll(qa, -1)) * Rotation().from_quat(np.roll(qb, -1))).as_matrix()
         assert np.allclose(mrp.mrp_to_dcm(ab), ref, atol=1e-9)
 
 
@@ -119,7 +124,7 @@ def test_printed_eq2_is_the_transpose():
 def test_euler_matches_scipy_zyx():
     for q in QUATS[:100]:
         rpy = mrp.quat_to_euler(q)
-        yaw, pitch, roll = Rotation.from_quat(np.roll(q, -1)).as_euler("ZYX")
+        yaw, pitch, roll = Rotation().from_quat(np.roll(q, -1)).as_euler("ZYX")
         if abs(abs(pitch) - np.pi / 2) < 1e-3:
             continue
         assert np.allclose(rpy, [roll, pitch, yaw], atol=1e-9)

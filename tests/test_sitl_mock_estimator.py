@@ -4,7 +4,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-from scipy import signal
 
 from sitl_mock.estimator import THIRD_ORDER_E_FOLD, Estimator, lowpass2p_coefficients
 from sitl_mock.plant import Plant
@@ -22,6 +21,7 @@ def hovering_state():
 
 def test_gyro_low_pass_is_a_two_pole_butterworth():
     """PX4's LowPassFilter2p is the prewarped bilinear Butterworth: scipy's design of the same order and cutoff."""
+    from scipy import signal                 # here: scipy.signal takes a second to load, in every collecting worker
     for fs, fc in ((250.0, 40.0), (500.0, 40.0), (250.0, 80.0)):
         b, a = signal.butter(2, fc / (0.5 * fs))
         c = lowpass2p_coefficients(fs, fc)
@@ -40,6 +40,7 @@ def test_paper_vehicle_sees_the_truth():
 
 def test_gyro_noise_keeps_sihs_density_at_any_step():
     """White noise of sigma per 250 Hz sample through the low-pass: the same output variance at 4 ms and 2 ms steps."""
+    from scipy import signal
     vehicle = dataclasses.replace(PAPER, sensors=Sensors(gyro_noise=(0.14, 0.07, 0.03)))
     x = hovering_state()
     stds = []

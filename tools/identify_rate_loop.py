@@ -23,9 +23,6 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from scipy.optimize import minimize  # noqa: E402
-from scipy.signal import lfilter  # noqa: E402
-
 from companion.console import Parser, UsageError, existing_file, number, run  # noqa: E402
 
 PROG = "companion-identify-rate-loop"
@@ -87,6 +84,7 @@ def read_log(path: Path) -> RateLog:
 
 def simulate(t_grid, u_grid, tau: float, delay: float, y0: float, t_out) -> np.ndarray:
     """First-order response to u(t - delay), u held between grid points, sampled at t_out."""
+    from scipy.signal import lfilter         # here, not at import: scipy.signal takes a second of CPU to load
     shifted = np.interp(t_grid - delay, t_grid, u_grid, left=u_grid[0])
     a = np.exp(-GRID_DT / max(tau, 1e-4))
     y, _ = lfilter([1.0 - a], [1.0, -a], shifted, zi=[a * y0])
@@ -95,6 +93,7 @@ def simulate(t_grid, u_grid, tau: float, delay: float, y0: float, t_out) -> np.n
 
 def fit(log: RateLog, axes: list[int], t_from: float, t_to: float) -> dict:
     """(tau, T) minimising the squared rate error over the window, and how well they explain the data."""
+    from scipy.optimize import minimize
     sel = (log.t >= t_from) & (log.t <= t_to)
     t_out = log.t[sel]
     if t_out.size < 50:
