@@ -57,3 +57,20 @@ def test_a_limit_cycle_stands_out_at_its_frequency():
         rates[:, 0] += 0.3 * np.sqrt(2.0) * np.sin(2.0 * np.pi * 2.0 * t)
         spectrum = rate_spectrum(t, rates)
         assert spectrum.prominence > PEAK_MAX and abs(spectrum.frequency - 2.0) < 0.4, (seed, spectrum)
+
+
+def test_receipt_stamps_in_bursts_change_no_verdict():
+    """A loaded machine reads a stream's datagrams late and in bursts (SIH's truth is stamped on receipt):
+    here four samples at a time, read together at the last one's time. The spectrum is taken at the
+    samples' mean spacing, which bursts do not change; red activity stays no line, a limit cycle stays one."""
+    t = np.arange(int(MISSION_S * RATE_HZ)) / RATE_HZ
+    received = t.copy()
+    for k in range(0, t.size, 4):
+        burst = received[k:k + 4]
+        burst[:] = t[min(k + 3, t.size - 1)] + 1e-5 * np.arange(burst.size)
+    for seed in range(10):
+        rates = red_rates(seed, 1.3, (0.12, 0.06))
+        assert rate_spectrum(received, rates).prominence <= PEAK_MAX, seed
+        rates[:, 0] += 0.3 * np.sqrt(2.0) * np.sin(2.0 * np.pi * 2.0 * t)
+        spectrum = rate_spectrum(received, rates)
+        assert spectrum.prominence > PEAK_MAX and abs(spectrum.frequency - 2.0) < 0.4, (seed, spectrum)

@@ -198,8 +198,8 @@ def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
     from scipy.signal import welch
     if t.size < 16:
         return Spectrum(math.nan, math.nan)
-    dt = float(np.median(np.diff(t)))
-    grid = np.arange(t[0], t[-1], dt)
+    dt = float(t[-1] - t[0]) / (t.size - 1)     # the mean spacing: receipt stamps of a loaded machine come in
+    grid = np.arange(t[0], t[-1], dt)           # bursts, whose median spacing is near zero
     fs = 1.0 / dt
     nper = min(int(round(SEGMENT_S * fs)), grid.size)
     psd = 0.0
