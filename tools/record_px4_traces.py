@@ -553,7 +553,7 @@ def correlation_time(t: np.ndarray, x: np.ndarray) -> float:
         return math.nan
     ac = np.correlate(x, x, "full")[n - 1:] / (x @ x)
     below = np.nonzero(ac < math.exp(-1.0))[0]
-    dt = float(np.median(np.diff(t)))
+    dt = float(t[-1] - t[0]) / (n - 1)      # the mean spacing: truth stamped on receipt can come in bursts
     return float(below[0] * dt) if below.size else float(n * dt)
 
 
