@@ -20,10 +20,15 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(PY) tools/demo.py --out demo_output
 
-# Three workers on two cores: a lockstep flight leaves its core idle while its two processes wait for each
-# other's datagrams, and a third worker fills those gaps (tests/conftest.py keeps shared fixtures on one worker).
+# Two sessions. The lockstep tests on three workers for two cores: a lockstep flight leaves its core idle while
+# its two processes wait for each other's datagrams, and a third worker fills those gaps (tests/conftest.py
+# keeps shared fixtures on one worker). Then the real-PX4 tests (marker px4) on two workers: PX4 flies in real
+# time, and three workers' load made its truth and its mocap stream late. Both run; either failing fails.
 test: setup
-	$(PY) -m pytest -q -n 3 --dist loadgroup
+	status=0; \
+	$(PY) -m pytest -q -n 3 --dist loadgroup -m "not px4" || status=1; \
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m px4 || status=1; \
+	exit $$status
 
 bench: setup
 	$(PY) tools/bench.py
