@@ -94,8 +94,11 @@ def random_flight_state(ctrl, t, attitude_error=0.2, rate_error=0.5):
 
 @pytest.mark.parametrize("source", ["attitude", "thrust_vector"])
 def test_v2_derivative_matches_the_corrected_derivation(source):
-    """dV2/dt = -k3|s3|^2 - k4|s4|^2 - eta2 s4^T sat(s4/phi) with exact J and no disturbance."""
+    """dV2/dt = -k3|s3|^2 - k4|s4|^2 - eta2 s4^T sat(s4/phi) with exact J and no disturbance, inside the
+    tilt limit (there, as in the V1 test, the limit replaces (9): the commanded thrust vector's derivative
+    is not the derivation's)."""
     cfg = dataclasses.replace(EXACT, derivative_source=source)
+    checked = 0
     for trial in range(20):
         ctrl = MsmcController(cfg)
         t = float(RNG.uniform(0, 10))
@@ -108,10 +111,15 @@ def test_v2_derivative_matches_the_corrected_derivation(source):
             x[OMEGA] = copy.deepcopy(ctrl).step(t, state_of(x), random_reference(t)).signals["omega_c"] \
                 + RNG.normal(scale=0.5, size=3)
         _, _, _, dv2, out = finite_difference_rates(x, ctrl, t)
+        f = out.signals["thrust_vector"]
+        if np.degrees(np.arccos(f[2] / np.linalg.norm(f))) > cfg.tilt_max_deg - 1:
+            continue
         s3, s4 = out.signals["s3"], out.signals["s4"]
         expected = -cfg.k3 * s3 @ s3 - cfg.k4 * s4 @ s4 - cfg.eta2 * s4 @ robust_switch(s4, cfg)
         assert expected < 0
         assert dv2 == pytest.approx(expected, rel=2e-3, abs=1e-4)
+        checked += 1
+    assert checked >= 10
 
 
 def test_v1_derivative_matches_eq_16_with_the_coupling_term():
