@@ -5,8 +5,9 @@
     python tools/record_px4_traces.py --only climb,rate_steps --out /tmp/traces
 
 Each experiment is a script of setpoints flown over PX4's onboard link, one setpoint per
-ODOMETRY frame (100 Hz). The same scripts fly the mock in lockstep (tests/test_sitl_mock_traces.py),
-and the same functions turn either flight into figures, so PX4 and the mock are measured alike.
+ODOMETRY frame (100 Hz). The same scripts fly the mock in lockstep (tests/test_sitl_mock_traces.py;
+``MOCK_SCRIPTS``: half the rate steps, no stream count after the hover), and the same functions turn
+either flight into figures, so PX4 and the mock are measured alike.
 Experiments:
 
 - ``climb``: thrust 0.6 with zero body rates from the ground in OFFBOARD, 3 s.
