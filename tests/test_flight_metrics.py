@@ -74,3 +74,13 @@ def test_receipt_stamps_in_bursts_change_no_verdict():
         rates[:, 0] += 0.3 * np.sqrt(2.0) * np.sin(2.0 * np.pi * 2.0 * t)
         spectrum = rate_spectrum(received, rates)
         assert spectrum.prominence > PEAK_MAX and abs(spectrum.frequency - 2.0) < 0.4, (seed, spectrum)
+
+
+def test_a_spectrum_without_a_local_maximum_has_no_line():
+    """Rates that fall smoothly through the band (a real-PX4 flight's truth gave such a PSD: no bin above
+    its neighbour) have no line, prominence 0; too few samples have no figure at all (NaN)."""
+    t = np.arange(int(MISSION_S * 25.0)) / 25.0
+    smooth = np.exp(-((t - 0.5 * MISSION_S) / 3.0) ** 2)
+    spectrum = rate_spectrum(t, np.column_stack([smooth, 0.5 * smooth]))
+    assert spectrum.prominence == 0.0 and np.isnan(spectrum.frequency)
+    assert np.isnan(rate_spectrum(t[:10], np.zeros((10, 2))).prominence)

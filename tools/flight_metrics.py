@@ -194,7 +194,8 @@ def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
     prominence is its PSD over the power law (a line in log-log) fitted through its neighbourhood,
     the bins 2 to NEIGHBOUR_BINS away on either side. The rate activity of a closed loop is red (it
     falls with frequency down to the gyro's white floor), so the band's lowest bins, on the slope,
-    are no peak. A smooth closed-loop response gives 1-4; a limit cycle gives far more."""
+    are no peak. A smooth closed-loop response gives 1-4; a limit cycle gives far more. A PSD without a local
+    maximum in the band has no line: prominence 0 (frequency NaN); too few samples give NaN for both."""
     from scipy.signal import welch
     if t.size < 16:
         return Spectrum(math.nan, math.nan)
@@ -220,7 +221,7 @@ def rate_spectrum(t: np.ndarray, rates: np.ndarray) -> Spectrum:
         prominence = float(np.exp(log_p[i] - (intercept + slope * log_f[i])))
         if not prominence <= best.prominence:
             best = Spectrum(float(f[i]), prominence)
-    return best
+    return best if math.isfinite(best.prominence) else Spectrum(math.nan, 0.0)
 
 
 def rms(values: np.ndarray) -> float:
