@@ -175,6 +175,7 @@ class Px4Sitl:
     model: str = "sihsim_quadx"
     _lock: object = field(default=None, repr=False)
     build: str | None = None
+    zenoh_port: int | None = None       # the port of its Zenoh client's locator, once enable_zenoh has set one
 
     @property
     def ports(self) -> dict[str, int]:
@@ -492,3 +493,99 @@ class Setup:
 
 class GpsSetup(Setup):
     """PX4 SIH as it boots: EKF2 on simulated IMU, baro, magnetometer and GPS (20-40 cm from truth)."""
+
+
+# -- the Zenoh bridge of the 2026-05 build -----------------------------------------------------------
+ZENOH_BUILD = "2026-05"
+ZENOH_PORT_BASE = 7450
+ZENOH_PUBLISHERS = ("vehicle_angular_velocity", "actuator_motors")
+
+
+def zenoh_port(instance: int) -> int:
+    """The TCP port PX4 instance ``instance`` connects its Zenoh client to: 7450+N (7447, Zenoh's and PX4's
+    default, stays free for an instance left at its default locator); the instances of ``reserve_instance``
+    (20-99) get 7470-7549."""
+    return ZENOH_PORT_BASE + instance
+
+
+def px4_command(px4: Px4Sitl, module: str, *args: str, timeout: float = 10.0) -> str:
+    """Run PX4 shell command ``module args`` on the running instance (its ``bin/px4-MODULE --instance N``
+    client); returns what the client printed. RuntimeError with one line if it cannot run."""
+    build = ["-b", px4.build] if px4.build else []
+    root = subprocess.run([str(px4.script), "root", *build], capture_output=True, text=True, timeout=120,
+                          check=False).stdout.strip()
+    client = Path(root) / "bin" / f"px4-{module}"
+    if not client.exists():
+        raise RuntimeError(f"PX4 build at {root or '?'} has no shell command {module!r}")
+    try:
+        done = subprocess.run([str(client), "--instance", str(px4.instance), *args], capture_output=True,
+                              text=True, timeout=timeout, cwd=px4.workdir, check=False)
+    except subprocess.TimeoutExpired:
+        raise RuntimeError(f"PX4 command '{module} {' '.join(args)}' did not return within {timeout:g} s") from None
+    return done.stdout + done.stderr
+
+
+def zenoh_publications(workdir: Path) -> list[str]:
+    """The uORB topics PX4's Zenoh bridge publishes by ``WORKDIR/zenoh/pub.csv`` (topic;uorb;instance[;options])."""
+    path = Path(workdir) / "zenoh" / "pub.csv"
+    if not path.exists():
+        return []
+    return [fields[1] for fields in (line.split(";") for line in path.read_text().splitlines()) if len(fields) >= 2]
+
+
+def enable_zenoh(px4: Px4Sitl, port: int | None = None, publishers: tuple[str, ...] = ZENOH_PUBLISHERS) -> int:
+    """Switch on PX4's Zenoh bridge on a running 2026-05 instance; returns the port it connects to.
+
+    PX4 shell commands: ``param set ZENOH_ENABLE 1`` + ``param save`` (so a reboot in the workdir starts it),
+    ``zenoh config net client tcp/127.0.0.1:PORT`` (WORKDIR/zenoh/net.txt), ``zenoh config add publisher
+    /fmu/out/TOPIC TOPIC`` for each of ``publishers`` not yet in WORKDIR/zenoh/pub.csv, then ``zenoh stop`` and
+    ``zenoh start``: the bridge reads its files when it starts, no reboot is needed. This build ignores the
+    per-publisher options of pub.csv (the global ZENOH_PUB_* parameters apply) and lists ``zenoh config delete``d
+    entries as blank lines that it then reports as parse errors, so entries are only ever added.
+    """
+    port = zenoh_port(px4.instance) if port is None else int(port)
+    px4_command(px4, "param", "set", "ZENOH_ENABLE", "1")
+    px4_command(px4, "param", "save")
+    px4_command(px4, "zenoh", "config", "net", "client", f"tcp/127.0.0.1:{port}")
+    for topic in publishers:
+        if topic not in zenoh_publications(px4.workdir):
+            px4_command(px4, "zenoh", "config", "add", "publisher", f"/fmu/out/{topic}", topic)
+        if topic not in zenoh_publications(px4.workdir):
+            raise RuntimeError(f"PX4 did not add uORB topic {topic!r} to its Zenoh publishers "
+                               f"({px4.workdir / 'zenoh' / 'pub.csv'})")
+    px4_command(px4, "zenoh", "stop")
+    px4_command(px4, "zenoh", "start")
+    px4.zenoh_port = port
+    return port
+
+
+def start_px4_zenoh(instance: int | None = None, port: int | None = None,
+                    publishers: tuple[str, ...] = ZENOH_PUBLISHERS, **kwargs) -> Px4Sitl:
+    """Boot a 2026-05 PX4 (``start_px4``'s arguments) with its Zenoh bridge on ``tcp/127.0.0.1:PORT``
+    (``zenoh_port(instance)`` by default) publishing ``publishers`` beside its defaults. PX4 is a Zenoh client:
+    it opens its session when the listener (a router ``Bus``) is there, retrying every 5 s after the bridge
+    starts. A router that goes away is found again no sooner than about 15 s after it went, then within
+    about 1 s of its return (measured on this build)."""
+    px4 = start_px4(instance, build=ZENOH_BUILD, **kwargs)
+    try:
+        enable_zenoh(px4, port, publishers)
+    except (RuntimeError, OSError):
+        px4.stop()
+        raise
+    return px4
+
+
+class ZenohSetup(Setup):
+    """PX4 SIH as it boots (GPS-grade EKF2) with its Zenoh bridge on: ``enable_zenoh`` before the flight."""
+
+    name = "zenoh"
+
+    def __init__(self, port: int | None = None, publishers: tuple[str, ...] = ZENOH_PUBLISHERS):
+        self.port, self.publishers = port, tuple(publishers)
+
+    def prepare(self, px4: Px4Sitl) -> Px4Sitl:
+        self.port = enable_zenoh(px4, self.port, self.publishers)
+        return px4
+
+    def report(self) -> dict:
+        return {"zenoh_locator": f"tcp/127.0.0.1:{self.port}", "zenoh_publishers_added": list(self.publishers)}
