@@ -75,6 +75,17 @@ class Options:
     repeat: int = 1
     signing_key: str | None = None
     speed: float = 1.0                 # the autopilot's seconds per wall second (--speed)
+    control: str = "rates"             # "rates" (body rates + thrust) or "torque" (Zenoh: torque + thrust)
+    parameters: str | None = None      # MAVLink connection the torque level reads CA_*/SIH_* over (--parameters)
+
+    @property
+    def zenoh(self) -> bool:
+        """True for PX4's Zenoh bridge (``zenoh:LOCATOR``, ``zenoh+client:LOCATOR``), else MAVLink."""
+        return is_zenoh_url(self.connect)
+
+
+def is_zenoh_url(url: str) -> bool:
+    return url.startswith(("zenoh:", "zenoh+client:"))
 
 
 class Companion:
@@ -91,7 +102,7 @@ class Companion:
         self.telemetry = Telemetry(TelemetryLimits(tl.max_position, tl.max_speed, tl.max_rate), source,
                                    velocity_filter=ConsistentVelocity(tl.velocity_from_position_s))
         self.timesync = TimeSync()
-        self.step = ControlStep(controller, cfg, options.rate, self.timesync, self.status)
+        self.step = ControlStep(controller, cfg, options.rate, self.timesync, self.status, options.control)
         self.operator = Operator(options.quiet, options.log_level)
         self.interrupts = Interrupts()
         self.log_path = new_log_path(options.log_dir)
@@ -122,7 +133,13 @@ class Companion:
         if self.opt.signing_key is not None:
             from companion.mavlink.signing import open_signing
             signing, self.signing_store = open_signing(self.opt.signing_key, self.opt.connect)
-        self.link = MavLink(self.opt.connect, self.opt.sysid or 1, self.opt.compid, self.opt.baud, signing=signing)
+        if self.opt.zenoh:
+            from companion.zenoh.link import ZenohLink
+            self.link = ZenohLink(self.opt.connect, self.opt.sysid or 1, self.opt.compid, domain=self.cfg.zenoh.domain,
+                                  subscribe_rates=self.cfg.zenoh.body_rates)
+        else:
+            self.link = MavLink(self.opt.connect, self.opt.sysid or 1, self.opt.compid, self.opt.baud,
+                                signing=signing)
         try:
             self.tlog = TlogWriter(self.log_path)
             self.link.tlog = self.tlog.write
@@ -167,7 +184,9 @@ class Companion:
                      level=logging.WARNING)
             return EXIT_ABORTED
         self._request_telemetry(time.monotonic())
-        if not self._wait_ready():
+        if self.opt.control == "torque" and not self._read_actuators():
+            return EXIT_ABORTED
+        if not self._wait_ready():           # also works off what arrived meanwhile
             return EXIT_ABORTED
         if airborne and not self.opt.dry_run:
             self._wait_home()
@@ -377,10 +396,26 @@ class Companion:
             return False
         return True
 
+    def _read_actuators(self) -> bool:
+        """The torque level's N m -> normalised map, from PX4's actuator parameters (``[zenoh] parameters``)."""
+        from companion.flight.actuators import ActuatorSetupError, read_actuator_map
+        try:
+            actuator_map, source = read_actuator_map(self.opt.parameters or self.cfg.zenoh.parameters,
+                                                     self.status.system, self.cfg)
+        except ActuatorSetupError as exc:
+            self.say(f"torque level: {exc}", level=logging.ERROR)
+            return False
+        self.step.actuator_map = actuator_map
+        self.say(f"actuators: {actuator_map.describe()} ({source})")
+        for msg in self.link.receive():         # what arrived meanwhile: bookkeeping only, too old to fly on
+            self.router.route(msg, time.monotonic())
+        return True
+
     def _request_telemetry(self, now: float) -> None:
-        """SET_MESSAGE_INTERVAL for what the loop flies on (and caps the rest); nothing in a dry run."""
+        """SET_MESSAGE_INTERVAL for what the loop flies on (and caps the rest); nothing in a dry run, nothing on
+        Zenoh (PX4's bridge publishes at its own rates)."""
         self._telemetry_requested_at = now
-        if self.opt.dry_run:
+        if self.opt.dry_run or self.opt.zenoh:
             return
         if self.telemetry.source == "odometry":
             self.commands.set_message_interval(mavlink2.MAVLINK_MSG_ID_ODOMETRY, self.opt.rate, now)
@@ -446,9 +481,10 @@ class Companion:
             return self.operator.confirm(
                 f"System {st.system} is in the air in {st.mode}. Take it over in OFFBOARD, hold it where it is for "
                 f"{self.cfg.flight.takeover_hold:g} s, then land it there? [y/N] ")
+        level = "torque and thrust" if self.opt.control == "torque" else "body-rate"
         return self.operator.confirm(
             f"Fly mission '{self.mission.name}' on system {st.system} (mode {st.mode}) in OFFBOARD "
-            f"with body-rate setpoints? The vehicle will arm and take off. [y/N] ")
+            f"with {level} setpoints? The vehicle will arm and take off. [y/N] ")
 
     # -- the loop ------------------------------------------------------------------------------
     def _loop(self) -> int:
@@ -523,7 +559,7 @@ class Companion:
             self.live.send(t, self.flight.phase, self.step.record, kind is SetpointKind.CONTROL, self.step.last_error)
 
     def _maybe_fall_back_telemetry(self, now: float) -> None:
-        if (self.cfg.telemetry.source == "auto" and not self._requested_attitude_position
+        if (self.cfg.telemetry.source == "auto" and not self._requested_attitude_position and not self.opt.zenoh
                 and self.telemetry.odometry_seen == 0 and now - self._telemetry_requested_at > 1.5):
             self._requested_attitude_position = True
             self.telemetry.source = "attitude_position"

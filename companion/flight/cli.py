@@ -43,10 +43,20 @@ def _host_port(text: str) -> tuple[str, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="companion", description="Fly a PX4 multicopter in OFFBOARD with the adaptive "
-                "multiple-sliding-mode MRP controller (body rates + thrust over MAVLink).")
+                "multiple-sliding-mode MRP controller: body rates + thrust over MAVLink, or torque + thrust "
+                "through PX4's Zenoh bridge.")
     p.add_argument("--connect", required=True, metavar="URL",
                    help="pymavlink connection string: udp:HOST:PORT (listen), udpin:, udpout:, tcp:HOST:PORT, "
-                        "or a serial device (/dev/ttyACM0, with --baud)")
+                        "or a serial device (/dev/ttyACM0, with --baud); or PX4's Zenoh bridge: "
+                        "zenoh:tcp/HOST:PORT (listen there as a router; PX4 is a client of tcp/127.0.0.1:7447) "
+                        "or zenoh+client:tcp/HOST:PORT (join that router)")
+    p.add_argument("--control", default=None, choices=("torque", "rates"),
+                   help="the setpoint level: torque = the MSMC's torque and thrust to PX4's control allocator "
+                        "(Zenoh only, the default there); rates = body rates and thrust to PX4's rate controller "
+                        "(the default on MAVLink)")
+    p.add_argument("--parameters", default=None, metavar="URL",
+                   help="MAVLink connection the torque level reads PX4's actuator parameters (CA_*, SIH_*) over at "
+                        "start; default [zenoh] parameters of the config (udpin:0.0.0.0:14540)")
     p.add_argument("--baud", type=baud_rate, default=57600, help="serial baud rate (default 57600)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing: sign every frame with this key (64 hex characters, mode 0600) and "
@@ -57,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=name_or_file, default=None, metavar="FILE",
                    help="companion TOML (thrust model, limits, geofence, ...; optional [msmc] overrides of "
                         "config/controller.toml); default config/companion.toml")
-    p.add_argument("--rate", type=_rate, default=100.0, metavar="HZ", help="control rate, 1..250 Hz (default 100)")
+    p.add_argument("--rate", type=_rate, default=None, metavar="HZ",
+                   help="control rate, 1..250 Hz (default 100 for body rates, 250 for torque)")
     p.add_argument("--log-dir", default="logs", metavar="DIR", help="where the .tlog goes (default logs/)")
     p.add_argument("--sysid", type=_id, default=None, help="our system id (default: the vehicle's)")
     p.add_argument("--compid", type=_id, default=191, help="our component id (default 191, onboard computer)")
@@ -90,7 +101,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    zenoh = args.connect.startswith(("zenoh:", "zenoh+client:"))
+    control = args.control or ("torque" if zenoh else "rates")
+    if control == "torque" and not zenoh:
+        parser.error("--control torque needs PX4's Zenoh bridge (--connect zenoh:tcp/HOST:PORT): over MAVLink PX4 "
+                     "takes body rates")
+    if zenoh and args.signing_key is not None:
+        parser.error("--signing-key signs MAVLink; a Zenoh link has no MAVLink frames to sign")
+    if control == "torque" and args.controller == "px4_position":
+        parser.error("--controller px4_position hands the reference to PX4's position control: use --control rates")
+    rate = args.rate if args.rate is not None else (250.0 if control == "torque" else 100.0)
     try:
         from companion.flight.app import Companion, Options
         from companion.flight.controllers import companion_controller
@@ -118,10 +140,11 @@ def _main(argv: list[str] | None) -> int:
         from companion.mavlink.signing import read_key
         read_key(args.signing_key)                   # a bad key file: one line, before anything else
     log_dir = writable_dir(args.log_dir, "--log-dir")
-    options = Options(connect=args.connect, controller=args.controller, rate=args.rate, log_dir=log_dir,
+    options = Options(connect=args.connect, controller=args.controller, rate=rate, log_dir=log_dir,
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
                       live_udp=args.live_udp, quiet=args.quiet, log_level=args.log_level, log_file=args.log_file,
-                      repeat=args.repeat, signing_key=args.signing_key, speed=args.speed,
+                      repeat=args.repeat, signing_key=args.signing_key, speed=args.speed, control=control,
+                      parameters=args.parameters,
                       config_file=str(args.config) if args.config else f"{DEFAULT_PATH} (default)")
     try:
         return Companion(options, cfg, controller, mission).run()

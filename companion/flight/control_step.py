@@ -87,8 +87,11 @@ class ControlStep:
     """Controller, limits and thrust model between a state sample and the setpoint on the wire."""
 
     def __init__(self, controller: Controller, cfg: CompanionConfig, rate: float, timesync: TimeSync,
-                 status: AutopilotStatus | None = None):
+                 status: AutopilotStatus | None = None, level: str = "rates"):
         self.controller = controller
+        self.level = level                  # "rates": body rates + thrust; "torque": normalised torque + thrust
+        self.actuator_map = None            # companion.control.actuator_map.ActuatorMap, for the torque level
+        self.torque_n = np.zeros(3)         # normalised torque as sent [-1, 1], FRD
         self.position_target = getattr(controller, "position_target", False)
         self.cfg = cfg
         self.timesync = timesync
@@ -159,6 +162,8 @@ class ControlStep:
         run in real time (lockstep, a speed factor), where no wall-clock measure applies.
         """
         link = self.cfg.link
+        if self.level == "torque":
+            return 0.0                      # the predictor models PX4's rate loop, which the torque level bypasses
         if link.latency_compensation == "fixed":
             return link.latency_s
         ts = self.timesync
@@ -186,9 +191,13 @@ class ControlStep:
                 thrust = self._control(t, state, flight)
             else:
                 omega_c[:] = 0.0
+                self.torque_n[:] = 0.0
                 thrust = self.last_thrust * flight.cut_fraction(t) if kind is SetpointKind.CUT else 0.0
-            sent = self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]),
-                                             float(omega_c[2]), thrust)
+            if self.level == "torque":
+                sent = self.link.send_torque_thrust(int(t * 1e6), self.torque_n, thrust)
+            else:
+                sent = self.link.send_body_rates(int(t * 1000), float(omega_c[0]), float(omega_c[1]),
+                                                 float(omega_c[2]), thrust)
         flight.thrust = thrust if math.isfinite(thrust) else self.last_thrust
         latency = time.perf_counter() - arrival
         if sent:
@@ -261,14 +270,21 @@ class ControlStep:
             out = self.controller.step(t_effect, settled, ref_effect, self.saturated)
         omega_c = self.omega_c
         wanted = out.omega_c.tolist()
-        if not (math.isfinite(out.thrust) and all(math.isfinite(w) for w in wanted)):
+        torque = self.level == "torque"
+        if not (math.isfinite(out.thrust) and all(math.isfinite(w) for w in wanted)
+                and (not torque or math.isfinite(float(out.torque.sum())))):
             np.clip(out.omega_c, -self.rate_max, self.rate_max, out=omega_c)
             self.record.set("T_d", out.thrust)
+            self.record.set("tau_d", out.torque)
             return math.nan                 # refused at the wire; the caller stops control
         saturated = False
         for i, (w, w_max) in enumerate(zip(wanted, self._rate_max)):
-            saturated = saturated or abs(w) > w_max
+            saturated = saturated or (abs(w) > w_max and not torque)
             omega_c[i] = min(max(w, -w_max), w_max)
+        if torque:
+            u = self.actuator_map.torque_to_normalised(out.torque)
+            saturated = saturated or float(np.max(np.abs(u))) > 1.0
+            np.clip(u, -1.0, 1.0, out=self.torque_n)
         raw = self.cfg.thrust_model.to_normalised(out.thrust)
         lim = self.cfg.limits
         thrust = min(max(raw, lim.thrust_min), lim.thrust_max)
@@ -280,5 +296,6 @@ class ControlStep:
         rec.set("horizon_ms", horizon * 1e3)
         self._record_signals(out.signals)
         rec.set("T_d", out.thrust)
+        rec.set("tau_d", out.torque)
         rec.set("saturated", float(self.saturated))
         return thrust

@@ -33,12 +33,14 @@ DEBUG_ARRAY_SIZE = _DEBUG_ARRAY.array_lengths[_DEBUG_ARRAY.fieldnames.index("dat
 # sliding variables s1..s4, m_hat [kg], Xi_hat [kg m^2], T_d [N], omega_c [rad/s, FRD, as sent],
 # normalised thrust (as sent), phase code, mission time [s], measured body rate [rad/s],
 # omega_d [rad/s, desired frame], desired yaw [rad], saturation flag, telemetry-to-send latency [ms],
-# d_hat [N, NED] and kv_hat [N/(m/s)] (NaN for the baselines), prediction horizon [ms].
+# d_hat [N, NED] and kv_hat [N/(m/s)] (NaN for the baselines), prediction horizon [ms], the controller's
+# body torque tau_d [N m, FRD] (what the torque level sends, before normalisation).
 CONTROL_LAYOUT = (
     ("pos_d", 3), ("pos", 3), ("vel_d", 3), ("vel", 3), ("sigma", 3), ("sigma_d", 3),
     ("s1", 3), ("s2", 3), ("s3", 3), ("s4", 3), ("m_hat", 1), ("xi_hat", 3), ("T_d", 1),
     ("omega_c", 3), ("thrust", 1), ("phase", 1), ("t_mission", 1), ("omega", 3), ("omega_d", 3),
     ("yaw_d", 1), ("saturated", 1), ("latency_ms", 1), ("d_hat", 3), ("kv_hat", 1), ("horizon_ms", 1),
+    ("tau_d", 3),
 )
 CONTROL_INDEX: dict[str, slice] = {}
 _i = 0

@@ -139,6 +139,22 @@ class Flight:
 
 
 @dataclass(frozen=True)
+class Zenoh:
+    """PX4's Zenoh bridge (``--connect zenoh:LOCATOR``) and the torque level's actuator map."""
+
+    domain: int = param(0, 0, 232, doc="PX4's ZENOH_DOMAIN_ID: the keys' leading number")
+    body_rates: bool = param(True, doc="read vehicle_angular_velocity (PX4 publishes it when its Zenoh config "
+                                       "has it) to clock the state at the gyro's rate")
+    parameters: str = param("udpin:0.0.0.0:14540", doc="MAVLink connection the torque level reads PX4's actuator "
+                                                       "parameters over at start; \"none\" = [zenoh] rotor_* only")
+    parameter_timeout: float = param(5.0, 0.5, 60.0, doc="wait for PX4's heartbeat on the parameter link, s")
+    rotor_thrust_max: float = param(5.0, 0.01, 1000.0, doc="one rotor's thrust at full command, N, where PX4 has "
+                                                           "no SIH_T_MAX (a real vehicle)")
+    rotor_moment_max: float = param(0.1, 0.0, 100.0, doc="one rotor's drag moment at full command, N m, where PX4 "
+                                                         "has no SIH_Q_MAX")
+
+
+@dataclass(frozen=True)
 class CompanionConfig:
     """Everything in config/companion.toml except [msmc]."""
 
@@ -149,6 +165,7 @@ class CompanionConfig:
     link: Link = field(default_factory=Link)
     rate_loop: RateLoop = field(default_factory=RateLoop)
     flight: Flight = field(default_factory=Flight)
+    zenoh: Zenoh = field(default_factory=Zenoh)
 
 
 def load_settings(path: str | Path | None = None,

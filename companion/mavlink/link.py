@@ -74,7 +74,38 @@ def _check_device(url: str) -> None:
         os.close(fd)
 
 
-class MavLink:
+class LogOnlyMessages:
+    """Messages written to the tlog only, never transmitted: the control records, named values and the
+    operator's lines. The host class has ``tlog`` (a hook or None) and ``_log_encoder`` (our identity)."""
+
+    tlog: TlogHook | None
+    _log_encoder: mavlink.MAVLink
+    _log_seq = 0
+
+    def _log(self, msg) -> None:
+        if self.tlog is not None:
+            msg.pack(self._log_encoder)
+            self.tlog(time.time_ns() // 1000 | 1, msg.get_msgbuf())
+
+    def log_debug_float_array(self, time_usec: int, name: str, array_id: int, data) -> None:
+        """DEBUG_FLOAT_ARRAY (58 floats) into the log only."""
+        if self.tlog is not None:
+            enc = self._log_encoder
+            self._log_seq = (self._log_seq + 1) & 0xFF
+            self.tlog(time.time_ns() // 1000 | 1, codec.pack_debug_float_array(
+                self._log_seq, enc.srcSystem, enc.srcComponent, time_usec, name.encode()[:10], array_id, data))
+
+    def log_named_value_float(self, time_boot_ms: int, name: str, value: float) -> None:
+        self._log(mavlink.MAVLink_named_value_float_message(time_boot_ms & 0xFFFFFFFF, name.encode()[:10], value))
+
+    def log_statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        """STATUSTEXT into the log only (operator lines), 50-character chunks."""
+        raw = text.encode("utf-8", "replace")
+        for i in range(0, max(len(raw), 1), 50):
+            self._log(mavlink.MAVLink_statustext_message(severity, raw[i:i + 50]))
+
+
+class MavLink(LogOnlyMessages):
     """A MAVLink 2 connection with a tlog hook and counters of dropped packets."""
 
     def __init__(self, url: str, source_system: int = 1, source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
@@ -90,7 +121,6 @@ class MavLink:
         self.mav = self.conn.mav
         self.mav.robust_parsing = True
         self._log_encoder = mavlink.MAVLink(None, source_system, source_component)
-        self._log_seq = 0
         self.tlog = tlog
         self.received = 0
         self.sent = 0
@@ -338,26 +368,3 @@ class MavLink:
     def send_param_request_read(self, name: str) -> None:
         """PARAM_REQUEST_READ by name (index -1)."""
         self.mav.param_request_read_send(self.target_system, self.target_component, name.encode()[:16], -1)
-
-    # -- log-only messages (written to the tlog, never transmitted) --------------------------
-    def _log(self, msg) -> None:
-        if self.tlog is not None:
-            msg.pack(self._log_encoder)
-            self.tlog(time.time_ns() // 1000 | 1, msg.get_msgbuf())
-
-    def log_debug_float_array(self, time_usec: int, name: str, array_id: int, data) -> None:
-        """DEBUG_FLOAT_ARRAY (58 floats) into the log only."""
-        if self.tlog is not None:
-            enc = self._log_encoder
-            self._log_seq = (self._log_seq + 1) & 0xFF
-            self.tlog(time.time_ns() // 1000 | 1, codec.pack_debug_float_array(
-                self._log_seq, enc.srcSystem, enc.srcComponent, time_usec, name.encode()[:10], array_id, data))
-
-    def log_named_value_float(self, time_boot_ms: int, name: str, value: float) -> None:
-        self._log(mavlink.MAVLink_named_value_float_message(time_boot_ms & 0xFFFFFFFF, name.encode()[:10], value))
-
-    def log_statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
-        """STATUSTEXT into the log only (operator lines), 50-character chunks."""
-        raw = text.encode("utf-8", "replace")
-        for i in range(0, max(len(raw), 1), 50):
-            self._log(mavlink.MAVLink_statustext_message(severity, raw[i:i + 50]))

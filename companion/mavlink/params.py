@@ -82,8 +82,9 @@ class ParamClient:
         return [m for m in self.link.receive()
                 if m.get_type() == "PARAM_VALUE" and (m.get_srcSystem(), m.get_srcComponent()) == target]
 
-    def _exchange(self, names: list[str], send, done) -> dict[str, ParamValue]:
-        """Send ``send(name, attempt)`` for each name until ``done(name, ParamValue)``; the replies by name."""
+    def _exchange(self, names: list[str], send, done, missing_ok: bool = False) -> dict[str, ParamValue]:
+        """Send ``send(name, attempt)`` for each name until ``done(name, ParamValue)``; the replies by name.
+        A name unanswered after every retry is an error, or (``missing_ok``) left out of the replies."""
         got: dict[str, ParamValue] = {}
         pending = {name: 0 for name in names}
         last_sent = {}
@@ -91,6 +92,9 @@ class ParamClient:
             now = self.clock()
             for name, attempts in list(pending.items()):
                 if now - last_sent.get(name, -math.inf) < self.timeout:
+                    continue
+                if attempts > self.retries and missing_ok:
+                    del pending[name]
                     continue
                 if attempts > self.retries:
                     raise ParamError(f"{name}: no answer from system {self.link.target_system} after "
@@ -108,10 +112,10 @@ class ParamClient:
                     del pending[name]
         return got
 
-    def read(self, names) -> dict[str, ParamValue]:
-        """Current values of ``names`` as PX4 reports them."""
+    def read(self, names, missing_ok: bool = False) -> dict[str, ParamValue]:
+        """Current values of ``names`` as PX4 reports them; with ``missing_ok`` those PX4 lacks are left out."""
         return self._exchange(list(names), lambda name, attempt: self.link.send_param_request_read(name),
-                              lambda name, value: True)
+                              lambda name, value: True, missing_ok)
 
     def write(self, params: dict[str, ParamValue]) -> dict[str, ParamValue]:
         """PARAM_SET every parameter with its type; done when PX4 reports each with the new value.
