@@ -12,6 +12,7 @@ from pathlib import Path
 
 from companion.config import ConfigError
 from companion.console import EXIT_USAGE, Parser, name_or_file, number, run
+from sitl_mock.autopilot.zenoh_io import DEFAULT_LOCATOR
 from sitl_mock.physics.disturbance import MODELS, Gust
 from sitl_mock.physics.vehicle import load_vehicle
 
@@ -157,9 +158,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds after boot before arming is allowed (PX4 SITL: about 3)")
     p.add_argument("--duration", type=number(0.0, 1e9), default=math.inf,
                    help="exit after this many simulated seconds")
-    p.add_argument("--px4", choices=("2025-03", "2026-05"), default="2025-03",
-                   help="the PX4 build to behave as: 2025-03 (the traces of tests/data; no signing) or 2026-05 "
-                        "(MAVLink 2 signing: SETUP_SIGNING, --signing-key)")
+    p.add_argument("--px4", choices=("2025-03", "2026-05"), default=None,
+                   help="the PX4 build to behave as: 2025-03 (the traces of tests/data; no signing; the default) or "
+                        "2026-05 (MAVLink 2 signing: SETUP_SIGNING, --signing-key; the Zenoh bridge; the default "
+                        "with --zenoh)")
+    p.add_argument("--zenoh", nargs="?", const=DEFAULT_LOCATOR, default=None, metavar="LOCATOR",
+                   help=f"also speak Zenoh as PX4 2026-05: a client of the router at LOCATOR (default "
+                        f"{DEFAULT_LOCATOR}), PX4's topics, keys and CDR payloads")
+    p.add_argument("--zenoh-domain", type=number(0, 232, int), default=0,
+                   help="with --zenoh: ZENOH_DOMAIN_ID, the keys' leading domain (0)")
+    p.add_argument("--zenoh-angular-velocity", action="store_true",
+                   help="with --zenoh: publish vehicle_angular_velocity too (PX4 does only when configured to)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="with --px4 2026-05: sign and check with this key (a key file as the companion's: 64 hex "
                         "characters, mode 0600)")
@@ -193,6 +202,23 @@ def _main(argv: list[str] | None) -> int:
         print("sitl-mock: error: --lockstep-pipeline is one period of latency already; leave out --latency",
               file=sys.stderr)
         return 2
+    if args.zenoh is None and (args.zenoh_domain or args.zenoh_angular_velocity):
+        print("sitl-mock: error: --zenoh-domain and --zenoh-angular-velocity need --zenoh", file=sys.stderr)
+        return 2
+    zenoh_errors: tuple = ()
+    if args.zenoh is not None:
+        from companion.zenoh.session import ZenohError, parse_endpoint
+        zenoh_errors = (ZenohError,)
+        if args.px4 == "2025-03":
+            print("sitl-mock: error: --zenoh needs --px4 2026-05 (PX4 of 2025-03 has no Zenoh bridge)",
+                  file=sys.stderr)
+            return 2
+        try:
+            parse_endpoint("zenoh+client:" + args.zenoh)
+        except ValueError as exc:
+            print(f"sitl-mock: error: --zenoh {args.zenoh[:80]!r}: {exc}", file=sys.stderr)
+            return 2
+    args.px4 = args.px4 or ("2026-05" if args.zenoh is not None else "2025-03")
     signing_key = None
     if args.signing_key is not None:
         if args.px4 != "2026-05":
@@ -220,7 +246,8 @@ def _main(argv: list[str] | None) -> int:
                   loss_out=args.loss if args.loss_out is None else args.loss_out, latency=args.latency,
                   blackouts=tuple(args.blackout), mass_changes=tuple(args.mass_change), gusts=tuple(args.gust),
                   boot_checks_time=args.boot_checks_time, duration=args.duration, px4=args.px4,
-                  signing_key=signing_key, state_dir=args.state_dir)
+                  signing_key=signing_key, state_dir=args.state_dir, zenoh=args.zenoh,
+                  zenoh_domain=args.zenoh_domain, zenoh_angular_velocity=args.zenoh_angular_velocity)
     try:
         server = MockServer(opt)
     except socket.gaierror as exc:
@@ -228,6 +255,10 @@ def _main(argv: list[str] | None) -> int:
         return EXIT_USAGE
     except OSError as exc:
         print(f"sitl-mock: error: cannot open UDP links: {exc}", file=sys.stderr)
+        return 1
+    except zenoh_errors as exc:
+        print(f"sitl-mock: error: --zenoh {args.zenoh}: cannot open the session ({str(exc).splitlines()[0][:160]})",
+              file=sys.stderr)
         return 1
     signal.signal(signal.SIGTERM, _terminate)
     if args.port_file is not None:
@@ -249,7 +280,8 @@ def _main(argv: list[str] | None) -> int:
               f"{args.disturbance}, {mode}; GCS link udp {g.local_port} -> {remote(g)}, "
               f"onboard link udp {o.local_port} -> {remote(o)}, SIH display (truth) udp {d.local_port} -> "
               f"{remote(d) if d.remote else 'nowhere'}; PX4 {args.px4}"
-              + (", signing" if server.signing_key is not None else ""), flush=True)
+              + (", signing" if server.signing_key is not None else "")
+              + (f"; Zenoh client of {args.zenoh} (domain {args.zenoh_domain})" if server.zenoh else ""), flush=True)
     try:
         server.run()
     except KeyboardInterrupt:

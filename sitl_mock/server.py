@@ -23,7 +23,7 @@ import numpy as np
 from companion.control import mrp
 from companion.control.mrp import mrp_tilt_cos, mrp_to_dcm, mrp_to_quat, quat_to_euler
 from companion.mavlink import codec
-from sitl_mock.autopilot import control
+from sitl_mock.autopilot import control, zenoh_io
 from sitl_mock.autopilot import flight_stack as fsm
 from sitl_mock.autopilot import mavlink_io as mio
 from sitl_mock.autopilot.estimator import Estimator
@@ -96,6 +96,9 @@ class Options:
     px4: str = "2025-03"                  # the PX4 build to behave as (PX4_BUILDS)
     signing_key: bytes | None = None      # --signing-key: the key PX4 has from the start (SIGNING_BUILDS only)
     state_dir: Path | None = None         # PX4's working folder: the signing key file (KEY_FILE)
+    zenoh: str | None = None              # --zenoh: the router's locator (PX4 is its client); None: no Zenoh
+    zenoh_domain: int = 0                 # ZENOH_DOMAIN_ID: the keys' leading domain
+    zenoh_angular_velocity: bool = False  # publish vehicle_angular_velocity (PX4 does when configured to)
 
 
 class Telemetry:
@@ -127,7 +130,7 @@ class MockServer:
         self.plant = Plant(self.vehicle, disturbance)
         self.params = Parameters({**vehicle_values(self.vehicle), "MAV_SYS_ID": i + 1})
         self._sih_values = {n: self.params[n] for n in SIH_PARAMS}
-        self.fs = FlightStack(self.params, boot_checks_time=opt.boot_checks_time)
+        self.fs = FlightStack(self.params, boot_checks_time=opt.boot_checks_time, rc=opt.px4 != "2026-05")
         self.x = self.plant.initial_state()
         self.estimator = Estimator(self.vehicle, FLIGHT_STACK_DT, self.params["IMU_GYRO_CUTOFF"], opt.seed)
         self.x_est = self.estimator.update(self.x)
@@ -168,6 +171,12 @@ class MockServer:
         self.ping_seq = 0
         self.signing_key: bytes | None = None
         self._start_signing()
+        self.zenoh = None
+        if opt.zenoh is not None:
+            from sitl_mock.autopilot.zenoh_io import ZenohBridge
+            self.zenoh = ZenohBridge(opt.zenoh, opt.zenoh_domain, opt.zenoh_angular_velocity,
+                                     opt.lockstep_period if opt.lockstep else None)
+        self.pacers = [*self.links, *([self.zenoh] if self.zenoh else [])]    # what paces the lockstep clock
 
     # ---------------------------------------------------------------- output
 
@@ -482,6 +491,13 @@ class MockServer:
         return self.fs.command_mode(self.t, mode)
 
     def _command(self, link: mio.Link, msg, command: int, p, frame: int | None) -> None:
+        result = self._command_result(link, command, p, frame)
+        mio.send_command_ack(link, self.t, command, result, msg.get_srcSystem(), msg.get_srcComponent())
+        self._report()
+
+    def _command_result(self, link: mio.Link | None, command: int, p, frame: int | None) -> int:
+        """MAV_RESULT of a command (COMMAND_LONG: ``frame`` None; COMMAND_INT; Zenoh VehicleCommand: ``link``
+        None, where the link's stream commands are unsupported)."""
         t, fs = self.t, self.fs
         result = fsm.UNSUPPORTED
         if frame is not None and frame not in COMMAND_FRAMES:
@@ -497,6 +513,8 @@ class MockServer:
         elif command == CMD_TAKEOFF:
             alt = p[6] if frame is None else float(p[6])
             result = fs.command_takeoff(t, alt, self.params["SIH_LOC_H0"])
+        elif link is None:
+            pass
         elif command == CMD_SET_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
             extra_ok = all(v == 0 or not math.isfinite(v) for v in (p[2], p[3])) and (p[6] == 0)
@@ -514,8 +532,26 @@ class MockServer:
                 int(p[0]) if math.isfinite(p[0]) else -1)
             ok = msg_id != ID["HEARTBEAT"] and self._send_message(link, msg_id, self._snapshot())
             result = fsm.ACCEPTED if ok else fsm.DENIED
-        mio.send_command_ack(link, t, command, result, msg.get_srcSystem(), msg.get_srcComponent())
-        self._report()
+        return result
+
+    def _handle_zenoh(self, item) -> None:
+        """One message of PX4's Zenoh bridge, as PX4's uORB subscribers take it (stamped on receipt)."""
+        fs, m, topic = self.fs, item.msg, item.topic
+        if topic == "vehicle_command":
+            if self._for_me(m.target_system, m.target_component, True):
+                p = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+                result = self._command_result(None, m.command, p, None)
+                self.zenoh.send_ack(self.t, m.command, result, m.source_system, m.source_component)
+        elif topic == "offboard_control_mode":
+            fs.offboard_mode(self.t, zenoh_io.offboard_level(m))
+        elif topic == "vehicle_thrust_setpoint":
+            fs.thrust_torque_setpoint(thrust_body=m.xyz)
+        elif topic == "vehicle_torque_setpoint":
+            fs.thrust_torque_setpoint(torque=m.xyz)
+        elif topic == "vehicle_rates_setpoint":
+            fs.rates_setpoint((m.roll, m.pitch, m.yaw), m.thrust_body)
+        elif topic == "trajectory_setpoint":
+            fs.trajectory_setpoint(m.position, m.velocity, m.acceleration, m.yaw, m.yawspeed)
 
     def _send_all_params(self, link: mio.Link) -> None:
         p, t = self.params, self.t
@@ -578,6 +614,14 @@ class MockServer:
                     link.counters["malformed"] += 1
                     if not self.opt.quiet:
                         print(f"[sitl_mock] dropped {msg.get_type()}: {exc!r}", file=sys.stderr, flush=True)
+        if self.zenoh is not None:
+            for item in self.zenoh.receive(self.t):
+                try:
+                    self._handle_zenoh(item)
+                except Exception as exc:  # a malformed field must never stop the mock
+                    self.zenoh.counters["malformed"] += 1
+                    if not self.opt.quiet:
+                        print(f"[sitl_mock] dropped Zenoh {item.topic}: {exc!r}", file=sys.stderr, flush=True)
         self._report()
 
     # ---------------------------------------------------------------- clock
@@ -601,16 +645,21 @@ class MockServer:
         if stack_step:                  # only the flight stack and the input handling change what it reports
             self._report()
         self._emit_telemetry()
+        if self.zenoh is not None:
+            self._emit_zenoh()
         for link in self.links:
             if link.outbox:
                 link.flush(self.t)
 
+    def _emit_zenoh(self) -> None:
+        self.zenoh.emit(self.t, lambda imu: self._snapshot(FULL if imu else EULER), self.fs, self.sysid, self.compid)
+
     def wait(self, timeout: float) -> list:
         """Block up to ``timeout`` [s] until a link is readable; the readable links (all of them on an error)."""
         try:
-            return select.select(self.links, [], [], max(0.0, timeout))[0]
+            return select.select(self.pacers, [], [], max(0.0, timeout))[0]
         except (InterruptedError, ValueError, OSError):
-            return self.links
+            return self.pacers
 
     def run(self) -> None:
         warm_up(self.vehicle)
@@ -642,20 +691,24 @@ class MockServer:
         ticks_per_period = max(1, int(round(period / TICK)))
         grace = self.opt.lockstep_grace
         lag = 1 if self.opt.lockstep_pipeline else 0
-        while self.running and not any(link.counters["datagrams"] for link in self.links):
+        pacers = self.pacers
+        while self.running and not (any(link.counters["datagrams"] for link in self.links)
+                                    or (self.zenoh is not None and self.zenoh.heard)):
             for link in self.links:
                 self._send_message(link, ID["HEARTBEAT"], self.telemetry)
             self.wait(0.25)
             self.poll_input()
         self._emit_telemetry()
+        if self.zenoh is not None:
+            self._emit_zenoh()
         first_frame_t = self.t
-        consumed = sum(link.setpoints_received for link in self.links)
+        consumed = sum(p.setpoints_received for p in pacers)
         lost_at_start = deque([0] * (lag + 2), maxlen=lag + 2)     # frames lost, at each recent period start
         while self.running and self.t < self.opt.duration:
             start = now = time.monotonic()
             deadline = start + grace
             spin_until = start + self.opt.lockstep_spin
-            lost_at_start.append(sum(link.frames_lost for link in self.links))
+            lost_at_start.append(sum(p.frames_lost for p in pacers))
             answered_t = self.t - lag * period                     # the time of the frame this period answers
             # No wait when that frame was lost (simulated loss: no answer will come) or never sent.
             wait = lost_at_start[-1 - lag] == lost_at_start[-2 - lag] and answered_t > first_frame_t - 1e-9
@@ -668,9 +721,9 @@ class MockServer:
                 self.poll_input(readable)
                 now = time.monotonic()
                 if lag:
-                    answered = any(link.newest_stamp_ms >= hold_from_ms - period * 1e3 for link in self.links)
+                    answered = any(p.newest_stamp_ms >= hold_from_ms - period * 1e3 for p in pacers)
                 else:
-                    received = sum(link.setpoints_received for link in self.links)
+                    received = sum(p.setpoints_received for p in pacers)
                     answered = received > consumed
                 if answered or now >= deadline:
                     self.graces += not answered
@@ -681,7 +734,7 @@ class MockServer:
                 self.poll_input([] if wait and answered else None)      # hand over what the new limit allows
             elif not wait:
                 self.poll_input()
-                received = sum(link.setpoints_received for link in self.links)
+                received = sum(p.setpoints_received for p in pacers)
             consumed = received
             for _ in range(ticks_per_period):
                 self.tick()
@@ -690,7 +743,7 @@ class MockServer:
         """The links readable at a period's start, after waiting for one as the period's waits do (serial
         lockstep: the answer to the telemetry just sent cannot be there yet); None, to poll all of them, while
         a link holds delayed messages."""
-        if any(link.inbox for link in self.links):
+        if any(p.inbox for p in self.pacers):
             return None
         now = time.monotonic()
         return self.wait(0.0 if now < spin_until else deadline - now)
@@ -698,13 +751,15 @@ class MockServer:
     def _hold_setpoints(self, stamp_ms: float, trailing: bool = False) -> None:
         """Let the links hand over only setpoints stamped before ``stamp_ms`` [ms] and what came before
         each; what came after the last, too, if ``trailing`` (the client did not answer in time)."""
-        for link in self.links:
-            link.hold_from_ms = stamp_ms
-            link.hold_trailing = not trailing
+        for pacer in self.pacers:
+            pacer.hold_from_ms = stamp_ms
+            pacer.hold_trailing = not trailing
 
     def close(self) -> None:
         for link in self.links:
             link.close()
+        if self.zenoh is not None:
+            self.zenoh.close()
 
     def cpu_line(self) -> str:
         """Simulated time and the CPU the loop used (after the warm-up), for the exit line."""

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20.common import MAV_RESULT_FAILED as FAILED  # noqa: F
 from pymavlink.dialects.v20.common import MAV_RESULT_TEMPORARILY_REJECTED as TEMPORARILY_REJECTED
 from pymavlink.dialects.v20.common import MAV_RESULT_UNSUPPORTED as UNSUPPORTED
 
+from companion.control import actuator_map
 from companion.control.mrp import mrp_to_quat, quat_to_euler
 from companion.mavlink.px4 import Mode
 from sitl_mock.autopilot import control
@@ -51,11 +52,16 @@ def mode_from_px4(main: int, sub: int) -> Mode | None:
 
 
 FALLBACKS = {0: Mode.POSCTL, 1: Mode.POSCTL, 2: Mode.POSCTL, 3: Mode.RTL, 4: Mode.LAND, 5: Mode.HOLD}
+# Offboard levels (OffboardControlMode's flags) -> the setpoint kind the flight stack flies.
+LEVEL_KINDS = {"position": "position", "velocity": "position", "acceleration": "position", "attitude": "attitude",
+               "body_rate": "rates", "thrust_and_torque": "torque"}
+KIND_LEVELS = {"position": "position", "attitude": "attitude", "rates": "body_rate", "torque": "thrust_and_torque"}
 
 
 @dataclass
 class OffboardSetpoint:
-    """Last offboard setpoint: kind 'rates' | 'attitude' | 'position', NED/FRD, SI units."""
+    """Last offboard setpoint: kind 'rates' | 'attitude' | 'position' | 'torque', NED/FRD, SI units; torque
+    and thrust_body normalised (PX4's vehicle_torque_setpoint, vehicle_thrust_setpoint)."""
 
     kind: str = ""
     rates: np.ndarray = None
@@ -66,13 +72,18 @@ class OffboardSetpoint:
     velocity: np.ndarray = None
     acceleration: np.ndarray = None
     yaw: float = math.nan
+    torque: np.ndarray = None
+    thrust_body: np.ndarray = None
+    level: str = ""
 
 
 class FlightStack:
     """Commander + navigator + controllers of one vehicle."""
 
-    def __init__(self, params: Parameters, home=(0.0, 0.0, 0.0), boot_checks_time: float = BOOT_CHECKS_TIME):
+    def __init__(self, params: Parameters, home=(0.0, 0.0, 0.0), boot_checks_time: float = BOOT_CHECKS_TIME,
+                 rc: bool = True):
         self.params = params
+        self.rc = rc                    # False: PX4 2026-05 without RC, a failsafe to a manual mode takes Return
         self.boot_checks_time = boot_checks_time
         self.events: list[tuple[int, str]] = []
         self.armed = False
@@ -92,7 +103,10 @@ class FlightStack:
         self.home = np.array(home, dtype=float)
         self.offboard = OffboardSetpoint(rates=np.zeros(3), q=np.array([1.0, 0, 0, 0]),
                                          position=np.full(3, math.nan), velocity=np.full(3, math.nan),
-                                         acceleration=np.full(3, math.nan))
+                                         acceleration=np.full(3, math.nan), torque=np.zeros(3),
+                                         thrust_body=np.zeros(3))
+        self._allocation = None
+        self._allocation_version = -1
         self.last_signal = -math.inf
         self.pos_ctl = control.PositionControl()
         self.rate_state = np.zeros(control.STATE_SIZE)
@@ -146,8 +160,46 @@ class FlightStack:
             sp.kind = "rates"
             sp.rates = np.array((rates[0], rates[1], math.nan if type_mask & 4 else rates[2]), dtype=float)
         sp.thrust = min(max(collective, 0.0), 1.0) if math.isfinite(collective) else 0.0
+        sp.level = KIND_LEVELS[sp.kind]
         self.last_signal = now
         return True
+
+    @property
+    def offboard_level(self) -> str | None:
+        """The offboard level flown (an OffboardControlMode flag name), None before any setpoint."""
+        return self.offboard.level or None
+
+    def offboard_mode(self, now: float, level: str | None) -> bool:
+        """OffboardControlMode (Zenoh) with ``level`` its first flag set; True if it counted as a signal."""
+        kind = LEVEL_KINDS.get(level)
+        if kind is None:
+            return False
+        self.offboard.kind = kind
+        self.offboard.level = level
+        self.last_signal = now
+        return True
+
+    def rates_setpoint(self, rates, thrust_body) -> None:
+        """vehicle_rates_setpoint: body rates [rad/s] FRD (NaN yaw: none), normalised thrust vector FRD."""
+        sp = self.offboard
+        sp.rates = np.array(rates, dtype=float)
+        collective = -float(thrust_body[2])
+        sp.thrust = min(max(collective, 0.0), 1.0) if math.isfinite(collective) else 0.0
+
+    def thrust_torque_setpoint(self, thrust_body=None, torque=None) -> None:
+        """vehicle_thrust_setpoint / vehicle_torque_setpoint: normalised thrust vector and torque, FRD."""
+        sp = self.offboard
+        for name, value in (("thrust_body", thrust_body), ("torque", torque)):
+            if value is not None:
+                v = np.array(value, dtype=float)
+                setattr(sp, name, np.where(np.isfinite(v), v, 0.0))
+
+    def trajectory_setpoint(self, pos, vel, acc, yaw: float, yaw_rate: float) -> None:
+        """trajectory_setpoint: NED position [m], velocity [m/s], acceleration [m/s^2], yaw [rad], yaw rate
+        [rad/s]; NaN: not controlled."""
+        sp = self.offboard
+        sp.position, sp.velocity, sp.acceleration = (np.array(v, dtype=float) for v in (pos, vel, acc))
+        sp.yaw, sp.yaw_rate = float(yaw), float(yaw_rate)
 
     def position_target(self, now: float, type_mask: int, frame: int, pos, vel, acc, yaw, yaw_rate) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED); True if it counted as a signal."""
@@ -166,6 +218,7 @@ class FlightStack:
                                    dtype=float)
         sp.yaw = float(yaw) if not type_mask & 1024 else math.nan
         sp.yaw_rate = float(yaw_rate) if not type_mask & 2048 else math.nan
+        sp.level = "position"
         self.last_signal = now
         return True
 
@@ -334,6 +387,8 @@ class FlightStack:
             self.thrust_sp = 0.0
             self.rate_sp[:] = 0.0
             self.q_sp = q.copy()
+        elif mode is Mode.OFFBOARD and self.offboard.kind == "torque":
+            return self._torque_mode(now, x)
         elif mode is Mode.OFFBOARD and self.offboard.kind in ("rates", "attitude"):
             self.position_controlled = False
             sp = self.offboard
@@ -353,6 +408,26 @@ class FlightStack:
         if not self.armed:
             return np.zeros(4)
         return u
+
+    def _torque_mode(self, now: float, x) -> np.ndarray:
+        """Offboard thrust_and_torque: PX4's rate controller off, the setpoints through its allocation."""
+        sp = self.offboard
+        self.position_controlled = False
+        self.thrust_sp = min(max(-float(sp.thrust_body[2]), 0.0), 1.0)
+        self.rate_sp[:] = math.nan
+        self.rate_state[:] = 0.0
+        u = self.allocation_commands(sp.thrust_body, sp.torque)
+        self._land_detector(now, x, self.thrust_sp, False, False)
+        self._auto_disarm(now)
+        return u if self.armed else np.zeros(4)
+
+    def allocation_commands(self, thrust_body, torque) -> np.ndarray:
+        """Rotor commands (0..1) of PX4's control allocation for a normalised thrust vector and torque (FRD),
+        on the CA_* rotor geometry of the parameters."""
+        if self._allocation_version != self.params.version:
+            self._allocation = actuator_map.actuator_map_from_parameters(self.params)
+            self._allocation_version = self.params.version
+        return self._allocation.motor_commands(torque, min(max(-float(thrust_body[2]), 0.0), 1.0))
 
     def _attitude_rates(self, q, q_sp, yaw_rate_ff):
         p = self.params
@@ -438,7 +513,8 @@ class FlightStack:
                 self.terminated = action == 6
                 self._disarm("failsafe" if action == 7 else "flight termination")
                 return
-            self._set_nav(FALLBACKS[action])
+            fallback = FALLBACKS[action]
+            self._set_nav(Mode.RTL if fallback is Mode.POSCTL and not self.rc else fallback)
         elif self.failsafe and not lost:
             self.failsafe = False
             self.note(SEV_INFO, "Failsafe deactivated")

@@ -107,6 +107,17 @@ _SPECS = (
     ("SIH_LOC_LON0", REAL32, 8.545594, -180.0, 180.0),
     ("SIH_LOC_H0", REAL32, 489.4, -420.0, 8848.0),
 )
+# PX4's control allocation geometry of sihsim_quadx (its airframe file; PX4's defaults PZ 0, CT 6.5, KM 0.05,
+# axis (0, 0, -1)).
+_ROTORS = ((1.0, 1.0, 0.05), (-1.0, -1.0, 0.05), (1.0, -1.0, -0.05), (-1.0, 1.0, -0.05))
+_SPECS += (("CA_AIRFRAME", INT32, 0, 0, 15), ("CA_ROTOR_COUNT", INT32, len(_ROTORS), 0, 12),
+           ("MC_AIRMODE", INT32, 0, 0, 2), ("THR_MDL_FAC", REAL32, 0.0, 0.0, 1.0),
+           ("SIH_VEHICLE_TYPE", INT32, 0, 0, 3)) + tuple(
+    spec for i, (px, py, km) in enumerate(_ROTORS) for spec in (
+        (f"CA_ROTOR{i}_PX", REAL32, px, -100.0, 100.0), (f"CA_ROTOR{i}_PY", REAL32, py, -100.0, 100.0),
+        (f"CA_ROTOR{i}_PZ", REAL32, 0.0, -100.0, 100.0), (f"CA_ROTOR{i}_KM", REAL32, km, -1.0, 1.0),
+        (f"CA_ROTOR{i}_CT", REAL32, 6.5, 0.0, 100.0), (f"CA_ROTOR{i}_AX", REAL32, 0.0, -100.0, 100.0),
+        (f"CA_ROTOR{i}_AY", REAL32, 0.0, -100.0, 100.0), (f"CA_ROTOR{i}_AZ", REAL32, -1.0, -100.0, 100.0)))
 SPECS = tuple(ParamSpec(*s) for s in _SPECS)
 SIH_PARAMS = ("SIH_MASS", "SIH_IXX", "SIH_IYY", "SIH_IZZ", "SIH_T_MAX", "SIH_Q_MAX", "SIH_L_ROLL",
               "SIH_L_PITCH", "SIH_KDV", "SIH_KDW", "SIH_T_TAU")
