@@ -96,10 +96,12 @@ class Bus:
         self._declare(lambda: self.session.declare_subscriber(key, handler), key)
 
     def publisher(self, key: str) -> Callable[[bytes], None]:
-        """A send function for ``key``: express (no batching), congestion drop, real-time priority."""
+        """A send function for ``key``: congestion drop, real-time priority, not express. PX4 2026-05's
+        zenoh-pico stops taking express samples from a router after 10-60 s at 750 samples/s (its
+        failsafe_flags then show offboard_control_signal_lost); without express none was lost in 90 s."""
         z = self._zenoh
         pub = self._declare(lambda: self.session.declare_publisher(
-            key, congestion_control=z.CongestionControl.DROP, priority=z.Priority.REAL_TIME, express=True), key)
+            key, congestion_control=z.CongestionControl.DROP, priority=z.Priority.REAL_TIME, express=False), key)
 
         def send(payload: bytes, put=pub.put) -> None:
             put(payload)
