@@ -158,3 +158,18 @@ def test_control_mode_logged_on_change():
     (named,) = tr.feed("vehicle_control_mode", cm)
     assert named.value == control_mode_bits(cm) == 0b1000011
     assert tr.feed("vehicle_control_mode", cm) == []
+
+
+def test_failsafe_flags_become_one_statustext_per_change():
+    from companion.mavlink.router import StatusTextAssembler
+    tr = Px4Translation()
+    flags = sample(msgs.FAILSAFE_FLAGS, timestamp=1, offboard_control_signal_lost=True, battery_warning=2,
+                   gcs_connection_lost=True, mode_req_offboard_signal=1)
+    texts = tr.feed("failsafe_flags", flags)
+    assembler = StatusTextAssembler()
+    whole = [t for t in (assembler.add(packed(m, tr)) for m in texts) if t is not None]
+    assert whole == ["failsafe flags: offboard_control_signal_lost, gcs_connection_lost, battery_warning"]
+    assert texts[0].severity == mavlink2.MAV_SEVERITY_WARNING
+    assert tr.feed("failsafe_flags", flags) == []
+    (clear,) = tr.feed("failsafe_flags", sample(msgs.FAILSAFE_FLAGS, timestamp=2))
+    assert packed(clear, tr).text == "failsafe flags: none"

@@ -16,6 +16,7 @@ from companion.mavlink.link import LinkError, MavLink
 from companion.mavlink.params import ParamClient, ParamError
 from companion.mavlink.px4 import mavlink2
 
+OFFBOARD_LOSS_TIMEOUT = "COM_OF_LOSS_T"   # s PX4 applies the last setpoint after setpoints stop
 PARAMETER_RETRIES = 4           # requests per parameter, 0.25 s apart: a parameter PX4 lacks costs 1.25 s
 
 
@@ -57,7 +58,8 @@ def read_parameters(url: str, system: int, heartbeat_timeout: float) -> dict[str
                                      f"--parameters)")
         link.set_target(system, mavlink2.MAV_COMP_ID_AUTOPILOT1)
         try:
-            values = ParamClient(link, timeout=0.25, retries=PARAMETER_RETRIES).read(PARAMETERS, missing_ok=True)
+            values = ParamClient(link, timeout=0.25, retries=PARAMETER_RETRIES).read(
+                (*PARAMETERS, OFFBOARD_LOSS_TIMEOUT), missing_ok=True)
         except ParamError as exc:
             raise ActuatorSetupError(f"parameters: {exc}") from None
     finally:
@@ -65,16 +67,14 @@ def read_parameters(url: str, system: int, heartbeat_timeout: float) -> dict[str
     return {name: float(v.value) for name, v in values.items()}
 
 
-def read_actuator_map(url: str, system: int, cfg: CompanionConfig) -> tuple[ActuatorMap, str]:
-    """(the map, where its parameters came from). ``url`` "none" builds it from the config alone."""
-    params: dict[str, float] = {}
-    if url != "none":
-        params = read_parameters(url, system, cfg.zenoh.parameter_timeout)
+def read_actuator_map(url: str, system: int, cfg: CompanionConfig) -> tuple[ActuatorMap, str, dict[str, float]]:
+    """(the map, where its parameters came from, the parameters read)."""
+    params = read_parameters(url, system, cfg.zenoh.parameter_timeout)
     missing = [name for name in PARAMETERS if name not in params and name not in OPTIONAL
                and name not in SIH_FIELDS]
-    if url == "none" or missing:
-        where = "none given" if url == "none" else f"PX4 lacks {missing[0]}"
-        raise ActuatorSetupError(f"the torque level needs PX4's rotor geometry (CA_*), read over MAVLink ({where})")
+    if missing:
+        raise ActuatorSetupError(f"the torque level needs PX4's rotor geometry (CA_*): PX4 on {url} lacks "
+                                 f"{missing[0]}")
     sih = [name for name in SIH_FIELDS if name in params]
     if sih:
         source = f"PX4's CA_* and SIH_* over {url}"
@@ -82,6 +82,6 @@ def read_actuator_map(url: str, system: int, cfg: CompanionConfig) -> tuple[Actu
         params.update(configured_parameters(cfg, params))
         source = f"PX4's CA_* over {url}; rotors from [zenoh] rotor_thrust_max, rotor_moment_max"
     try:
-        return actuator_map_from_parameters(params), source
+        return actuator_map_from_parameters(params), source, params
     except ValueError as exc:
         raise ActuatorSetupError(str(exc)) from None

@@ -53,6 +53,7 @@ from companion.mavlink.system import (
 LOG_BYTES_PER_STEP = 800       # a control step's records in the .tlog (about 610 measured at 100 Hz), with room
 LOG_MARGIN_BYTES = 8 << 20     # beside the flight's own records
 HOME_WAIT_S = 3.0
+HELD_TORQUE_WARN_S = 0.5       # s of COM_OF_LOSS_T above which the torque level warns
 
 @dataclass
 class Options:
@@ -398,15 +399,20 @@ class Companion:
 
     def _read_actuators(self) -> bool:
         """The torque level's N m -> normalised map, from PX4's actuator parameters (``[zenoh] parameters``)."""
-        from companion.flight.actuators import ActuatorSetupError, read_actuator_map
+        from companion.flight.actuators import OFFBOARD_LOSS_TIMEOUT, ActuatorSetupError, read_actuator_map
         try:
-            actuator_map, source = read_actuator_map(self.opt.parameters or self.cfg.zenoh.parameters,
-                                                     self.status.system, self.cfg)
+            actuator_map, source, params = read_actuator_map(self.opt.parameters or self.cfg.zenoh.parameters,
+                                                             self.status.system, self.cfg)
         except ActuatorSetupError as exc:
             self.say(f"torque level: {exc}", level=logging.ERROR)
             return False
         self.step.actuator_map = actuator_map
         self.say(f"actuators: {actuator_map.describe()} ({source})")
+        hold = params.get(OFFBOARD_LOSS_TIMEOUT, math.nan)
+        if hold > HELD_TORQUE_WARN_S:
+            self.say(f"PX4 applies the last torque for {OFFBOARD_LOSS_TIMEOUT} = {hold:g} s after setpoints stop (a "
+                     f"dead companion, a lost link) before its failsafe: a shorter {OFFBOARD_LOSS_TIMEOUT} (0.2-0.5 s) "
+                     "limits how far the vehicle tilts and sinks meanwhile", level=logging.WARNING)
         for msg in self.link.receive():         # what arrived meanwhile: bookkeeping only, too old to fly on
             self.router.route(msg, time.monotonic())
         return True

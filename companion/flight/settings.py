@@ -146,7 +146,7 @@ class Zenoh:
     body_rates: bool = param(True, doc="read vehicle_angular_velocity (PX4 publishes it when its Zenoh config "
                                        "has it) to clock the state at the gyro's rate")
     parameters: str = param("udpin:0.0.0.0:14540", doc="MAVLink connection the torque level reads PX4's actuator "
-                                                       "parameters over at start; \"none\" = [zenoh] rotor_* only")
+                                                       "parameters (CA_*, SIH_*, COM_OF_LOSS_T) over at start")
     parameter_timeout: float = param(5.0, 0.5, 60.0, doc="wait for PX4's heartbeat on the parameter link, s")
     rotor_thrust_max: float = param(5.0, 0.01, 1000.0, doc="one rotor's thrust at full command, N, where PX4 has "
                                                            "no SIH_T_MAX (a real vehicle)")

@@ -69,10 +69,15 @@ NO_COVARIANCE = [math.nan] + [0.0] * 20
 # The topics the companion reads, and the one that clocks a state, in order of preference.
 SUBSCRIBED = (msgs.VEHICLE_STATUS, msgs.VEHICLE_ODOMETRY, msgs.VEHICLE_ATTITUDE, msgs.VEHICLE_ANGULAR_VELOCITY,
               msgs.VEHICLE_LAND_DETECTED, msgs.VEHICLE_COMMAND_ACK, msgs.VEHICLE_LOCAL_POSITION,
-              msgs.VEHICLE_CONTROL_MODE)
+              msgs.VEHICLE_CONTROL_MODE, msgs.FAILSAFE_FLAGS)
 CONTROL_MODE_FLAGS = ("flag_armed", "flag_control_offboard_enabled", "flag_control_position_enabled",
                       "flag_control_velocity_enabled", "flag_control_attitude_enabled",
                       "flag_control_rates_enabled", "flag_control_allocation_enabled")
+
+
+# failsafe_flags' conditions (not its mode requirements), in the message's order.
+FAILSAFE_CONDITIONS = tuple(name for name, _, _ in msgs.FAILSAFE_FLAGS.fields
+                            if not name.startswith("mode_req_") and name != "timestamp")
 
 
 def control_mode_bits(msg) -> int:
@@ -104,6 +109,8 @@ class Px4Translation:
         self.origin: tuple | None = None
         self.control_mode: int | None = None
         self.nav_state: int | None = None
+        self.failsafe_flags: tuple = ()
+        self._text_id = 0
 
     def feed(self, topic: str, m) -> list:
         handler = getattr(self, "_" + topic, None)
@@ -190,6 +197,23 @@ class Px4Translation:
             return []
         self.origin = origin
         return [mavlink2.MAVLink_gps_global_origin_message(*origin, int(m.ref_timestamp))]
+
+    def _failsafe_flags(self, m) -> list:
+        """STATUSTEXT naming the failsafe conditions PX4 flags (PX4's MAVLink side says only "Failsafe
+        activated"), once per change; a warning while any is set."""
+        flags = tuple(name for name in FAILSAFE_CONDITIONS if getattr(m, name))
+        if flags == self.failsafe_flags:
+            return []
+        self.failsafe_flags = flags
+        text = "failsafe flags: " + (", ".join(flags) if flags else "none")
+        severity = mavlink2.MAV_SEVERITY_WARNING if flags else mavlink2.MAV_SEVERITY_INFO
+        raw = text.encode()
+        self._text_id = self._text_id % 0xFFFF + 1
+        chunks = [raw[i:i + 50] for i in range(0, len(raw), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")              # a full last chunk would leave the text open
+        return [mavlink2.MAVLink_statustext_message(severity, chunk, self._text_id, seq)
+                for seq, chunk in enumerate(chunks)]
 
     def _vehicle_control_mode(self, m) -> list:
         bits = control_mode_bits(m)
