@@ -269,3 +269,16 @@ def wait_until(predicate, timeout: float, what: str, interval: float = 0.01):
         if time.monotonic() >= end:
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
         time.sleep(interval)
+
+
+def kill_and_watch(proc, log_path, text: str, timeout: float = 10.0) -> bool:
+    """SIGKILL ``proc`` (a companion), then wait up to ``timeout`` s for ``text`` in the mock's log at
+    ``log_path`` (the mock running on alone into its fallback); True if it appeared."""
+    proc.kill()
+    proc.wait()
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if text in log_path.read_text(errors="replace"):
+            return True
+        time.sleep(0.05)
+    return False

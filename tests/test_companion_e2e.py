@@ -15,7 +15,6 @@ import os
 import re
 import signal
 import socket
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,7 @@ from companion.analysis.log2csv import convert  # noqa: E402
 from sitl_mock.runs.fly_mock import fly  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
-from mavlink_helpers import tlog_records  # noqa: E402
+from mavlink_helpers import kill_and_watch, tlog_records  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 RMS_BOUND = 0.05
@@ -186,12 +185,7 @@ def test_baseline_controller_flies_over_mavlink(tmp_path):
 
 def test_companion_killed_mid_flight_mock_falls_back(tmp_path):
     def kill(proc, ports):
-        proc.kill()
-        proc.wait()
-        for _ in range(200):                       # the mock runs on alone (grace steps) until it falls back
-            if "Position" in ports["mock_log"].read_text(errors="replace"):
-                break
-            time.sleep(0.05)
+        kill_and_watch(proc, ports["mock_log"], "Position")
     flight = fly("paper_takeoff_hover_land", ["--lockstep", "--lockstep-grace", "0.01"], [],
                  log_dir=tmp_path / "logs", during=_during_mission(kill))
     assert flight.returncode == -signal.SIGKILL

@@ -15,12 +15,11 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from zenoh_helpers import free_port  # noqa: E402
-
 from companion.control.actuator_map import actuator_map_from_parameters  # noqa: E402
 from companion.zenoh import px4_msgs  # noqa: E402
 from companion.zenoh.session import Bus, Inbox  # noqa: E402
 from sitl_mock.autopilot import zenoh_io  # noqa: E402
+from sitl_mock.runs.fly_mock import free_port  # noqa: E402
 from sitl_mock.server import TICK, MockServer, Options  # noqa: E402
 
 TRAFFIC = Path(__file__).parent / "data" / "px4_zenoh_2026-05" / "traffic.json"

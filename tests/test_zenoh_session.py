@@ -5,7 +5,8 @@ import select
 from pathlib import Path
 
 import pytest
-from zenoh_helpers import free_port
+
+from sitl_mock.runs.fly_mock import free_port  # noqa: E402
 
 pytest.importorskip("zenoh")
 

@@ -1,7 +1,8 @@
-"""Fly the companion against ``sitl_mock`` (both as subprocesses, UDP loopback) and read the result.
+"""Fly the companion against ``sitl_mock`` (both as subprocesses, UDP loopback or Zenoh) and read the result.
 
     companion-fly-mock --mission circle --mock-args "--lockstep --latency 0.02 --lockstep-period 0.02" \
         --companion-args "--rate 50"
+    companion-fly-mock --connect zenoh --mission circle --mock-args "--lockstep"
 
 Used by tests/test_companion_e2e.py and tools/bench_companion.py. Prints the
 companion's output, its exit code, and the RMS/max position error after a start time.
@@ -14,6 +15,7 @@ import json
 import os
 import re
 import shlex
+import socket
 import subprocess
 import sys
 import tempfile
@@ -135,6 +137,40 @@ class Flight:
 
 
 COMPANION = (sys.executable, "-m", "companion.flight.cli")
+TORQUE_LOCKSTEP_PERIOD = 0.004      # s: the torque level's 250 Hz, one mock frame per setpoint
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A local port on 127.0.0.1 that nothing holds now (TCP by default; ``socket.SOCK_DGRAM`` for UDP)."""
+    with socket.socket(socket.AF_INET, kind) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _given(args, option: str) -> bool:
+    return any(arg == option or arg.startswith(option + "=") for arg in args)
+
+
+def _option(args, option: str) -> str | None:
+    """The value of ``option`` in ``args`` (``--x v`` or ``--x=v``; the last one given), else None."""
+    value = None
+    for i, arg in enumerate(args):
+        if arg == option and i + 1 < len(args):
+            value = args[i + 1]
+        elif arg.startswith(option + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def zenoh_mock_args(mock_args, companion_args, locator: str) -> list[str]:
+    """The mock's options for a Zenoh flight: a client of ``locator`` publishing vehicle_angular_velocity,
+    and, at the torque level (the default on Zenoh), the 250 Hz lockstep period unless one is given."""
+    extra = ["--zenoh", locator]
+    if "--zenoh-angular-velocity" not in mock_args:
+        extra.append("--zenoh-angular-velocity")
+    if (_option(companion_args, "--control") or "torque") == "torque" and not _given(mock_args, "--lockstep-period"):
+        extra += ["--lockstep-period", str(TORQUE_LOCKSTEP_PERIOD)]
+    return [*mock_args, *extra]
 
 
 def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple = ("--lockstep",),
@@ -145,10 +181,13 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     ``during(proc_companion, ports)`` (optional) runs while the companion flies; ``ports`` has the
     companion's UDP port ("onboard", udpin only), the mock's ("mock_gcs", "mock_onboard"), the
     mock's output file ("mock_log") and its process ("mock"). ``connect``: "udpin" (the companion listens on a port it
-    binds, and the mock sends there, like PX4 SITL to 14540) or "udpout" (the companion sends to
+    binds, and the mock sends there, like PX4 SITL to 14540), "udpout" (the companion sends to
     the mock's port first; needed with ``--latency`` in lockstep, whose first heartbeat waits for
-    the clock to start). ``program``: the companion's command line before its options (e.g. under
-    ``prlimit``, or a wrapper script).
+    the clock to start) or "zenoh" (the companion listens as a Zenoh router on a free TCP port, "zenoh" in
+    ``ports``, and the mock joins it as PX4 2026-05 does, ``zenoh_mock_args``; the torque level reads PX4's
+    parameters from the mock's onboard MAVLink link, sent to a free UDP port the companion binds, unless
+    ``companion_args`` give ``--parameters``). ``program``: the companion's command line before its options
+    (e.g. under ``prlimit``, or a wrapper script).
     """
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="companion_logs_"))
     mock_log = tempfile.NamedTemporaryFile(prefix="mock_", suffix=".log", delete=False)
@@ -172,6 +211,27 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
                     break
             if companion_port is not None:
                 mock, ports = start_mock_process(mock_args, mock_log, onboard_remote=companion_port)
+        elif connect == "zenoh":
+            zenoh_port, companion_port = free_port(), None
+            parameter_port = NO_REMOTE
+            if not _given(companion_args, "--parameters"):
+                parameter_port = free_port(socket.SOCK_DGRAM)
+                command[-1:-1] = ["--parameters", f"udpin:127.0.0.1:{parameter_port}"]
+            # The companion is the router: it listens before the mock, its client, starts.
+            listening = [arg for arg in command if arg != "--quiet"]
+            comp = subprocess.Popen(listening + [f"zenoh:tcp/127.0.0.1:{zenoh_port}"], cwd=PACKAGES,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            listens = False
+            for line in comp.stdout:
+                head.append(line)
+                if "waiting for a PX4 heartbeat" in line:
+                    listens = True
+                    break
+            if listens:
+                mock, ports = start_mock_process(zenoh_mock_args(mock_args, companion_args,
+                                                                 f"tcp/127.0.0.1:{zenoh_port}"),
+                                                 mock_log, onboard_remote=parameter_port)
+                ports["zenoh"] = zenoh_port
         else:
             mock, ports = start_mock_process(mock_args, mock_log)
             companion_port = None
@@ -179,7 +239,7 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         if during is not None and mock is not None:
             during(comp, {"onboard": companion_port, "mock_gcs": ports["gcs"], "mock_onboard": ports["onboard"],
-                          "mock_log": Path(mock_log.name), "mock": mock})
+                          "mock_log": Path(mock_log.name), "mock": mock, "zenoh": ports.get("zenoh")})
         try:
             out, err = comp.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -226,7 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="t_from", type=number(0.0, 1e5, float, "s"), default=6.0,
                    help="error window start, mission s")
     p.add_argument("--out", default=None)
-    p.add_argument("--connect", default="udpin", choices=("udpin", "udpout"))
+    p.add_argument("--connect", default="udpin", choices=("udpin", "udpout", "zenoh"),
+                   help="udpin/udpout: MAVLink over UDP; zenoh: PX4 2026-05's Zenoh bridge (the companion the router)")
     return p
 
 
@@ -245,13 +306,14 @@ def _main(argv) -> int:
     from sitl_mock.cli import build_parser as mock_parser
     for option in ("--connect", "--mission", "--log-dir"):        # the flight sets these itself
         if any(arg == option or arg.startswith(option + "=") for arg in companion_args):
-            raise UsageError(f"--companion-args: {option} is set by {PROG} (use its own --connect udpin|udpout, "
+            raise UsageError(f"--companion-args: {option} is set by {PROG} (use its own --connect udpin|udpout|zenoh, "
                              f"--mission, --out)")
     if args.out is not None:
         writable_dir(args.out, "--out")
     load_mission(args.mission)                 # bad input: one line here, before any process starts
     mock_parser().parse_args(mock_args)
-    cli.build_parser().parse_args(["--connect", "udpin:127.0.0.1:0", *companion_args])
+    url = "zenoh:tcp/127.0.0.1:0" if args.connect == "zenoh" else "udpin:127.0.0.1:0"
+    cli.build_parser().parse_args(["--connect", url, *companion_args])
     f = fly(args.mission, mock_args, companion_args, connect=args.connect)
     print(f.stdout[-3000:], f.stderr[-2000:])
     print(f"exit {f.returncode}, wall {f.wall_time:.1f} s, log {f.log_path}")
