@@ -105,13 +105,13 @@ def signing_cost(n: int = 20000) -> dict[str, float]:
     return {"sign_us": (t1 - t0) / n * 1e6, "check_us": (t2 - t1) / n * 1e6}
 
 
-def _loadavg() -> str:
+def loadavg() -> str:
     return f"{' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores"
 
 
 def _main(argv) -> int:
     args = build_parser().parse_args(argv)
-    print(f"load average before: {_loadavg()}")
+    print(f"load average before: {loadavg()}")
     variants = [("", [], [])]
     if args.signing:
         from companion.mavlink.signing import write_new_key
@@ -144,7 +144,7 @@ def _main(argv) -> int:
         cost = signing_cost()
         print(f"signing in this process: sign a setpoint {cost['sign_us']:.2f} us, check a telemetry frame "
               f"{cost['check_us']:.2f} us")
-    print(f"load average after: {_loadavg()}")
+    print(f"load average after: {loadavg()}")
     return 0
 
 
