@@ -52,29 +52,34 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 
+
+from px4_results import (  # noqa: E402
+    TOUCHDOWN_MAX,
+    Result,
+    assert_completed_disarmed_on_the_ground,
+    assert_flew_the_mission,
+    assert_on_the_ground,
+    rate_tolerance,
+)
+
 from companion.mavlink.px4 import Mode, split_custom_mode  # noqa: E402
 from tools import px4_sitl  # noqa: E402
 from tools.flight_metrics import LINE_MAX as PEAK_MAX  # noqa: E402
 from tools.flight_metrics import (  # noqa: E402
-    FlightLog,
     arm_offset,
     estimate_lag,
-    flight_figures,
     ground_level,
     interpolate,
     read_tlog,
-    settled_window,
 )
 from tools.px4_flight import POSCTL_MAIN_MODE, FlightSpec, fly_many  # noqa: E402
 
 pytestmark = pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_sitl.missing_reason())
 
 MISSIONS = ("paper_stabilize", "paper_takeoff_hover_land", "circle", "figure8")
-TOUCHDOWN_MAX = 0.5          # m/s by truth, the goal
 TRACKING_RATIO = 0.5         # MSMC estimate-vs-reference RMS / PX4's own position control's
 STEP_RATIO = 1.0             # the same on paper_stabilize's step (module docstring)
 MOVING = ("circle", "figure8")
-RATE_CORRELATION_S = 1.3     # s, correlation time of EKF2's velocity error, which drives the slow rate activity
 GPS_GRADE_M = 1.0            # m, truth vs estimate RMS in flight
 CLOCK_MATCH_S = 0.15         # s, about four truth samples
 COM_OF_LOSS_T = 1.0          # s, PX4's offboard-loss timeout (px4-offboard-facts section 2)
@@ -104,47 +109,6 @@ FLIGHTS = {
 MISSION_FLIGHTS = [k for k, s in FLIGHTS.items() if s.action is None]
 REAL_TIME = ("killed",)      # the flights at -s 1, one per build
 MPC_Z_VEL_MAX_DN = 1.5       # m/s, the fastest descent of any PX4 position-controlled mode
-
-
-def assert_flew_the_mission(*results) -> None:
-    """Figures of a flight that was aborted describe a part of the mission only: compare whole flights."""
-    for r in results:
-        assert r.flight.returncode == 0, "the flight did not complete; its figures are not the mission's\n" + \
-            r.describe()
-
-
-def rate_tolerance(window_s: float) -> float:
-    """3 sigma of the ratio of two rate RMS values over ``window_s`` s each (module docstring)."""
-    return 1.0 + 3.0 / math.sqrt(window_s / RATE_CORRELATION_S)
-
-
-def assert_on_the_ground(height, velocity):
-    """At rest, no higher than the take-off ground (by truth). SIH's ground stops a vehicle only while the
-    net force points down, so a landing vehicle still braking may come to rest a little below it."""
-    assert np.all(height < 0.1) and np.all(np.linalg.norm(velocity, axis=1) < 0.05), (height, velocity)
-
-
-class Result:
-    """One flight with its log and figures read once."""
-
-    def __init__(self, flight):
-        self.flight = flight
-        self.log: FlightLog | None = read_tlog(flight.log_path) if flight.log_path else None
-        self.figures: dict = {}
-        self.settled: dict = {}
-        if self.log is not None and flight.truth is not None:
-            self.figures = flight_figures(self.log, flight.truth, flight.spec.mission)
-            win = settled_window(self.log)
-            self.settled = flight_figures(self.log, flight.truth, flight.spec.mission, window=win) if win else {}
-
-    def describe(self) -> str:
-        f = self.flight
-        return (f"{f.spec.label}: exit {f.returncode} {f.error}\n" + f.stdout[-2500:] + f.stderr[-800:]
-                + "\n" + "\n".join(f.px4_log.splitlines()[-15:]))
-
-    def rate_figures(self) -> dict:
-        """Rate figures over the mission phase; for the step of paper_stabilize, once it has been flown."""
-        return self.settled if self.flight.spec.mission == "paper_stabilize" else self.figures
 
 
 @pytest.fixture(scope="module")
@@ -181,16 +145,7 @@ def test_dry_run_against_fresh_px4(px4, tmp_path):
 # -- missions ----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("label", MISSION_FLIGHTS)
 def test_mission_completes_and_ends_disarmed_on_the_ground(flights, label):
-    r = flights[label]
-    assert r.flight.returncode == 0, r.describe()
-    for event in ("connected", "streaming", "offboard", "armed", "landing", "landed", "disarmed"):
-        assert f"phase: {event}" in r.flight.stdout, r.describe()
-    assert not r.log.hb_base_mode[-1] & 128                    # PX4's last heartbeat: disarmed
-    truth = r.flight.truth
-    ground = ground_level(r.log, truth)
-    after = truth.time >= r.log.hb_wall[np.nonzero(r.log.hb_base_mode & 128)[0][-1]]
-    assert after.any()
-    assert_on_the_ground(ground - truth.position[after, 2], truth.velocity[after])
+    assert_completed_disarmed_on_the_ground(flights[label])
 
 
 @pytest.mark.parametrize("label", MISSION_FLIGHTS + ["sigint"])

@@ -39,12 +39,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 
 from tools.px4_mocap import MocapSetup  # noqa: E402
-from tools.px4_sitl import GpsSetup, Px4Sitl, Setup, TruthRecorder, TruthTrace, start_px4  # noqa: E402
+from tools.px4_sitl import GpsSetup, Px4Sitl, Setup, TruthRecorder, TruthTrace, ZenohSetup, start_px4  # noqa: E402
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-ACTIONS = ("sigint", "sigkill", "gcs_posctl")
+ACTIONS = ("sigint", "sigkill", "gcs_posctl", "cut_link")
 POSCTL_MAIN_MODE = 3
 MSG_HEARTBEAT = 0
 
@@ -89,7 +89,9 @@ class SignedSetup(GpsSetup):
 
 SETUPS = {"gps": GpsSetup, "mocap": MocapSetup, "signed": SignedSetup,
           "signed_without_key": lambda: SignedSetup("none"), "signed_other_key": lambda: SignedSetup("other"),
-          "signed_lagging": lambda: SignedSetup("vehicle", lag_s=120.0)}
+          "signed_lagging": lambda: SignedSetup("vehicle", lag_s=120.0),
+          "zenoh": ZenohSetup, "zenoh_mocap": lambda: ZenohSetup(MocapSetup()),
+          "zenoh_router": lambda: ZenohSetup(router=True)}
 
 
 def make_setup(name: str) -> Setup:
@@ -224,9 +226,9 @@ class Px4Flight:
 def _companion_command(spec: FlightSpec, px4: Px4Sitl, log_dir: Path, setup: Setup) -> list[str]:
     config = [] if "--config" in spec.companion_args or setup.companion_config is None else \
         ["--config", str(setup.companion_config)]
-    return [sys.executable, "-m", "companion.flight.cli", "--connect", px4.connect, "--yes", "--mission", spec.mission,
-            "--controller", spec.controller, "--log-dir", str(log_dir), *spec.companion_speed, *config,
-            *setup.companion_args, *spec.companion_args]
+    return [sys.executable, "-m", "companion.flight.cli", "--connect", setup.connect(px4), "--yes", "--mission",
+            spec.mission, "--controller", spec.controller, "--log-dir", str(log_dir), *spec.companion_speed, *config,
+            *setup.arguments(px4), *spec.companion_args]
 
 
 def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: bool = False,
@@ -252,7 +254,7 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
             gcs = Gcs(px4, sticks=spec.action == "gcs_posctl", speed=spec.speed)
         proc = subprocess.Popen(_companion_command(spec, px4, log_dir, setup), cwd=REPO, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        reader = threading.Thread(target=_read_lines, args=(proc, flight, gcs), daemon=True)
+        reader = threading.Thread(target=_read_lines, args=(proc, flight, gcs, setup), daemon=True)
         reader.start()
         try:
             proc.wait(timeout=spec.timeout)
@@ -336,21 +338,21 @@ def load_truth(path: str | Path) -> TruthTrace:
     return TruthTrace(d["time"], d["position"], d["velocity"], d["q"], d["omega"], tuple(d["origin"]))
 
 
-def _read_lines(proc, flight: Px4Flight, gcs: Gcs | None) -> None:
+def _read_lines(proc, flight: Px4Flight, gcs: Gcs | None, setup: Setup) -> None:
     """Collect the companion's stdout with wall stamps and take the spec's action when due."""
     spec = flight.spec
     timer = None
     for line in proc.stdout:
         flight.lines.append((time.time(), line))
         if spec.action is not None and timer is None and "phase: mission" in line:
-            timer = threading.Timer(spec.action_delay / spec.speed, _act, args=(proc, flight, gcs))
+            timer = threading.Timer(spec.action_delay / spec.speed, _act, args=(proc, flight, gcs, setup))
             timer.daemon = True
             timer.start()
     if timer is not None:
         timer.cancel()
 
 
-def _act(proc, flight: Px4Flight, gcs: Gcs | None) -> None:
+def _act(proc, flight: Px4Flight, gcs: Gcs | None, setup: Setup) -> None:
     if proc.poll() is not None:
         return
     flight.action_time = time.time()
@@ -361,6 +363,8 @@ def _act(proc, flight: Px4Flight, gcs: Gcs | None) -> None:
         proc.send_signal(signal.SIGKILL)
     elif action == "gcs_posctl" and gcs is not None:
         gcs.set_mode(POSCTL_MAIN_MODE)
+    elif action == "cut_link":
+        setup.cut_link()
 
 
 def fly_many(specs: list[FlightSpec], concurrency: int = 6, stagger: float = 1.0,

@@ -490,6 +490,17 @@ class Setup:
         """What the setup did, for the flight's record (JSON-able)."""
         return {}
 
+    def connect(self, px4: Px4Sitl) -> str:
+        """The companion's --connect for the flight."""
+        return px4.connect
+
+    def arguments(self, px4: Px4Sitl) -> tuple[str, ...]:
+        """More options for the companion's command line (``companion_args`` by default)."""
+        return tuple(self.companion_args)
+
+    def cut_link(self) -> None:
+        """Cut the link between PX4 and the companion (the ``cut_link`` action), where the setup can."""
+
 
 class GpsSetup(Setup):
     """PX4 SIH as it boots: EKF2 on simulated IMU, baro, magnetometer and GPS (20-40 cm from truth)."""
@@ -576,16 +587,48 @@ def start_px4_zenoh(instance: int | None = None, port: int | None = None,
 
 
 class ZenohSetup(Setup):
-    """PX4 SIH as it boots (GPS-grade EKF2) with its Zenoh bridge on: ``enable_zenoh`` before the flight."""
+    """Another setup (default: PX4 SIH as it boots, GPS-grade EKF2) with PX4's Zenoh bridge on (``enable_zenoh``
+    after the base setup's ``prepare``): the companion flies through the bridge and reads PX4's actuator
+    parameters over the onboard MAVLink link."""
 
     name = "zenoh"
 
-    def __init__(self, port: int | None = None, publishers: tuple[str, ...] = ZENOH_PUBLISHERS):
+    def __init__(self, base: Setup | None = None, port: int | None = None,
+                 publishers: tuple[str, ...] = ZENOH_PUBLISHERS, router: bool = False):
+        self.base = base if base is not None else GpsSetup()
         self.port, self.publishers = port, tuple(publishers)
+        self.router = router            # a router of the setup's own that PX4 and the companion join
+        self.bus = None
+        self.name = "zenoh" if self.base.name == "gps" else f"zenoh_{self.base.name}"
+        self.truth_rate_hz = self.base.truth_rate_hz
+        self.companion_config = self.base.companion_config
 
     def prepare(self, px4: Px4Sitl) -> Px4Sitl:
+        px4 = self.base.prepare(px4)
         self.port = enable_zenoh(px4, self.port, self.publishers)
         return px4
 
+    def start(self, px4: Px4Sitl, truth: TruthRecorder) -> None:
+        self.base.start(px4, truth)
+        if self.router:
+            from companion.zenoh.session import Bus
+            self.bus = Bus("router", f"tcp/127.0.0.1:{self.port}")
+
+    def cut_link(self) -> None:
+        """Close the setup's router: PX4 and the companion lose each other at once."""
+        if self.bus is not None:
+            self.bus.close()
+
+    def stop(self) -> None:
+        self.cut_link()
+        self.base.stop()
+
+    def connect(self, px4: Px4Sitl) -> str:
+        return f"zenoh{'+client' if self.router else ''}:tcp/127.0.0.1:{self.port}"
+
+    def arguments(self, px4: Px4Sitl) -> tuple[str, ...]:
+        return (*self.base.arguments(px4), "--parameters", px4.connect)
+
     def report(self) -> dict:
-        return {"zenoh_locator": f"tcp/127.0.0.1:{self.port}", "zenoh_publishers_added": list(self.publishers)}
+        return {**self.base.report(), "zenoh_locator": f"tcp/127.0.0.1:{self.port}",
+                "zenoh_publishers_added": list(self.publishers)}
