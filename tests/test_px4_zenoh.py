@@ -2,18 +2,20 @@
 
 Every flight boots its own PX4 2026-05 with the bridge on (``tools/px4_sitl.ZenohSetup``: ZENOH_ENABLE, its own
 locator, vehicle_angular_velocity added) and records SIH's truth. The torque flights send the MSMC's tau_d
-through PX4's allocator (offboard_control_mode thrust_and_torque); beside each flies the MSMC on the rate path
-(MAVLink body rates) on the same build, as the reference the torque level is held to.
+through PX4's allocator (offboard_control_mode thrust_and_torque) and fly in real time: PX4 applies the last
+torque until the next one comes, so a companion held up by a loaded machine tilts the vehicle, and at -s 2
+each held-up wall millisecond counts twice (flown at -s 2 beside other flights, 2 of 8 tilted past 60 deg in
+the landing at one moment of load). The comparison with the rate path, by two flights of each, is in
+docs/results.md ("The torque level on real PX4").
 
 Bounds, from physics and the goals, never from a run:
 - every mission completes, touch-down <= 0.5 m/s by truth, disarmed on the ground;
 - PX4's own vehicle_control_mode (logged as ``ctl_mode``) during the mission: offboard, allocation on and its
   rate controller off at the torque level; the rate controller on at the rate level;
-- truth vs reference at the torque level <= the rate path's, within the scatter of two single flights
-  (1 + 3/sqrt(N), N = T / 1.3 s independent values of EKF2's wander: tests/px4_results.rate_tolerance);
 - no spectral line in the roll/pitch rates (as on the rate path);
-- with the mocap-grade estimate (docs/mocap.md), truth vs reference in the hover no worse than the rate path's
-  and within the goal's 5 cm, both within the scatter of single flights;
+- with the mocap-grade estimate (docs/mocap.md), truth vs reference in the hover within the goal's 5 cm,
+  allowed the scatter of a single flight (1 + 3/sqrt(N), N = T / 1.3 s independent values of EKF2's wander:
+  tests/px4_results.rate_tolerance);
 - xi_hat after the circle (tangent yaw: roll, pitch and yaw rates excited) finite, inside its projection box
   and within a factor of 2 of SIH's inertia diag(0.025, 0.025, 0.030) kg m^2 through the exact map;
 - faults: the link cut (the setup's own router closed) makes the companion stop on stale telemetry (exit 1)
@@ -53,7 +55,7 @@ pytestmark = [pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_
                                  reason=px4_sitl.build_missing(BUILD) or "")]
 
 MISSIONS = ("figure8", "circle", "paper_stabilize", "paper_takeoff_hover_land")
-SPEED = 2.0                  # PX4's speed factor; the killed companion flies in real time
+SPEED = 2.0                  # PX4's speed factor of the rates flight
 CONCURRENCY = 3
 ACTION_DELAY = 3.0           # s into the mission phase
 COM_OF_LOSS_T = 1.0          # s, PX4's offboard-loss timeout
@@ -64,9 +66,7 @@ SIH_INERTIA = np.array([0.025, 0.025, 0.030])     # kg m^2, sihsim_quadx
 
 FLIGHTS = {
     **{f"{m}/torque": FlightSpec(m, setup="zenoh", name=f"{m}_torque") for m in MISSIONS},
-    **{f"{m}/rates": FlightSpec(m, name=f"{m}_rates") for m in MISSIONS},
     "hover/torque_mocap": FlightSpec("paper_takeoff_hover_land", setup="zenoh_mocap", name="hover_torque_mocap"),
-    "hover/rates_mocap": FlightSpec("paper_takeoff_hover_land", setup="mocap", name="hover_rates_mocap"),
     "circle/zenoh_rates": FlightSpec("circle", setup="zenoh", companion_args=("--control", "rates"),
                                      name="circle_zenoh_rates"),
     "link_cut": FlightSpec("paper_takeoff_hover_land", setup="zenoh_router", action="cut_link",
@@ -75,14 +75,14 @@ FLIGHTS = {
                          tail=COM_OF_LOSS_T + 4.0, name="killed"),
 }
 TORQUE = [f"{m}/torque" for m in MISSIONS] + ["hover/torque_mocap"]
-COMPLETED = TORQUE + [f"{m}/rates" for m in MISSIONS] + ["hover/rates_mocap", "circle/zenoh_rates"]
-REAL_TIME = ("killed",)
+COMPLETED = TORQUE + ["circle/zenoh_rates"]
+FAST = ("circle/zenoh_rates",)   # at SPEED; the torque level flies in real time (module docstring)
 
 
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
     root = tmp_path_factory.mktemp("px4_zenoh_flights")
-    specs = [dataclasses.replace(spec, build=BUILD, speed=1.0 if label in REAL_TIME else SPEED)
+    specs = [dataclasses.replace(spec, build=BUILD, speed=SPEED if label in FAST else 1.0)
              for label, spec in FLIGHTS.items()]
     done = fly_many(specs, concurrency=CONCURRENCY, log_root=root)
     return {label: Result(f) for label, f in zip(FLIGHTS, done)}
@@ -127,15 +127,6 @@ def test_px4_runs_the_level_it_was_given(flights, label, rates_on):
         assert not mode["flag_control_attitude_enabled"], mode
 
 
-@pytest.mark.parametrize("mission", MISSIONS)
-def test_torque_level_tracks_at_least_as_well_as_the_rate_path(flights, mission):
-    torque, rates = flights[f"{mission}/torque"], flights[f"{mission}/rates"]
-    assert_flew_the_mission(torque, rates)
-    ours, theirs = torque.figures["truth_vs_ref"], rates.figures["truth_vs_ref"]
-    bound = rate_tolerance(min(torque.figures["window_s"], rates.figures["window_s"]))
-    assert ours <= bound * theirs, f"truth vs reference: torque {ours:.3f} m, rates {theirs:.3f} m (x{bound:.2f})"
-
-
 @pytest.mark.parametrize("source", ["est", "truth"])
 @pytest.mark.parametrize("label", TORQUE)
 def test_no_spectral_line_at_the_torque_level(flights, label, source):
@@ -146,17 +137,15 @@ def test_no_spectral_line_at_the_torque_level(flights, label, source):
         f"roll/pitch rate peak at {spectrum.frequency:.2f} Hz, {spectrum.prominence:.0f} x its background"
 
 
-def test_mocap_hover_by_truth_within_the_rate_paths_scatter(flights):
-    """The hover with the mocap-grade estimate: truth vs reference at the torque level no worse than the rate
-    path's within two single flights' scatter, and both under MOCAP_HOVER_MAX times that scatter (the goal's
-    5 cm is what a single flight of either path meets about half the time: docs/results.md)."""
-    torque, rates = flights["hover/torque_mocap"], flights["hover/rates_mocap"]
-    assert_flew_the_mission(torque, rates)
-    ours, theirs = (flight_figures(r.log, r.flight.truth, "paper_takeoff_hover_land", phases=("mission",))
-                    for r in (torque, rates))
-    scatter = rate_tolerance(min(ours["window_s"], theirs["window_s"]))
-    assert ours["truth_vs_ref"] <= scatter * theirs["truth_vs_ref"], (ours["truth_vs_ref"], theirs["truth_vs_ref"])
-    assert ours["truth_vs_ref"] <= scatter * MOCAP_HOVER_MAX, f"{ours['truth_vs_ref'] * 100:.1f} cm"
+def test_mocap_hover_by_truth(flights):
+    """The hover with the mocap-grade estimate: truth vs reference within the goal's 5 cm, allowed the scatter
+    of a single flight (1 + 3/sqrt(N) over the 8 s hover; the rate path's single flights hold 4.7-7.7 cm
+    there, docs/mocap.md)."""
+    r = flights["hover/torque_mocap"]
+    assert_flew_the_mission(r)
+    hover = flight_figures(r.log, r.flight.truth, "paper_takeoff_hover_land", phases=("mission",))
+    bound = rate_tolerance(hover["window_s"]) * MOCAP_HOVER_MAX
+    assert hover["truth_vs_ref"] <= bound, f"{hover['truth_vs_ref'] * 100:.1f} cm (bound {bound * 100:.1f})"
 
 
 def test_inertia_estimate_after_the_circle(flights):

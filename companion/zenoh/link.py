@@ -65,6 +65,7 @@ NAV_STATE_MODES = {
 }
 POSITION_MAX_AGE_S = 0.2                          # a state needs a position this recent (PX4's clock)
 NO_COVARIANCE = [math.nan] + [0.0] * 20
+OFFBOARD_MODE_HZ = 50.0                           # offboard_control_mode's rate beside faster setpoints
 
 # The topics the companion reads, and the one that clocks a state, in order of preference.
 SUBSCRIBED = (msgs.VEHICLE_STATUS, msgs.VEHICLE_ODOMETRY, msgs.VEHICLE_ATTITUDE, msgs.VEHICLE_ANGULAR_VELOCITY,
@@ -266,6 +267,8 @@ class ZenohLink(LogOnlyMessages):
             msgs.VEHICLE_COMMAND, msgs.OFFBOARD_CONTROL_MODE, msgs.VEHICLE_RATES_SETPOINT,
             msgs.VEHICLE_TORQUE_SETPOINT, msgs.VEHICLE_THRUST_SETPOINT, msgs.TRAJECTORY_SETPOINT)}
         self._timesync_replies: list[int] = []
+        self._offboard_level: dict | None = None
+        self._offboard_sent = -math.inf
 
     # -- identity, as MavLink --------------------------------------------------------------------
     def set_source(self, system: int, component: int) -> None:
@@ -354,6 +357,12 @@ class ZenohLink(LogOnlyMessages):
         """No heartbeat on Zenoh: PX4 watches offboard_control_mode's age instead."""
 
     def _offboard(self, t_us: int, **level) -> None:
+        """offboard_control_mode naming ``level``, at OFFBOARD_MODE_HZ (PX4 needs it at 2 Hz or more; a
+        sample per setpoint would be a third of PX4's inbound load at 250 Hz), and at once on a change."""
+        now = time.monotonic()
+        if level == self._offboard_level and now - self._offboard_sent < 1.0 / OFFBOARD_MODE_HZ:
+            return
+        self._offboard_level, self._offboard_sent = level, now
         self._put("offboard_control_mode", msgs.OFFBOARD_CONTROL_MODE.encode(timestamp=t_us, **level))
 
     def send_body_rates(self, time_boot_ms: int, roll_rate: float, pitch_rate: float, yaw_rate: float,
