@@ -337,12 +337,14 @@ def test_an_untracked_body_stops_the_stream_is_reported_and_resumes(natnet_run):
     first_back = first_untracked + int(np.argmax(traj.tracked[first_untracked:]))
     t_lost, t_back = sent[first_untracked], sent[first_back]
     period = 1.0 / FRAME_HZ
-    # While the body is untracked nothing new goes out: an ODOMETRY received in that time is a frame sent before
-    # it (held up by the shared machine's scheduling), never a pose repeated or made up.
+    # While the body is untracked nothing new goes out: an ODOMETRY received in that time is a tracked frame, one
+    # sent before (held up by the shared machine's scheduling) or the first one back (forwarded and received
+    # before the server's thread stamped its send), never an untracked pose, repeated or made up.
     ned = np.array([ENU_TO_NED @ p for p in traj.position])
     during = [int(np.argmin(np.linalg.norm(ned - np.array([m.x, m.y, m.z]), axis=1)))
               for t, m in odometry if t_lost + SCHED_S < t < t_back]
-    assert all(i < first_untracked for i in during), ("ODOMETRY went on while the body was untracked", during)
+    assert all(i < first_untracked or i >= first_back for i in during), (
+        "ODOMETRY went on while the body was untracked", during, (first_untracked, first_back))
     # The first tracked frame is reported ("tracked: forwarding"), and so is the end of the stream after the play.
     play = (sent[0], max(sent.values()))
     assert any("tracked: forwarding" in line for _, line in lines), [line for _, line in lines]
