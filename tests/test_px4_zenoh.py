@@ -8,6 +8,9 @@ each held-up wall millisecond counts twice (flown at -s 2 beside other flights, 
 the landing at one moment of load). The comparison with the rate path, by two flights of each, is in
 docs/results.md ("The torque level on real PX4").
 
+The four missions fly at the torque level, take-off/hover/land with the mocap-grade estimate (its GPS-grade
+flight is in the bench); a rates flight over Zenoh, a cut link and a killed companion beside them.
+
 Bounds, from physics and the goals, never from a run:
 - every mission completes, touch-down <= 0.5 m/s by truth, disarmed on the ground;
 - PX4's own vehicle_control_mode (logged as ``ctl_mode``) during the mission: offboard, allocation on and its
@@ -54,9 +57,9 @@ pytestmark = [pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_
               pytest.mark.skipif(px4_sitl.build_missing(BUILD) is not None,
                                  reason=px4_sitl.build_missing(BUILD) or "")]
 
-MISSIONS = ("figure8", "circle", "paper_stabilize", "paper_takeoff_hover_land")
+MISSIONS = ("figure8", "circle", "paper_stabilize")       # paper_takeoff_hover_land: with the mocap estimate
 SPEED = 2.0                  # PX4's speed factor of the rates flight
-CONCURRENCY = 3
+CONCURRENCY = 2              # beside the other real-PX4 modules' flights on the second xdist worker
 ACTION_DELAY = 3.0           # s into the mission phase
 COM_OF_LOSS_T = 1.0          # s, PX4's offboard-loss timeout
 MOCAP_HOVER_MAX = 0.05       # m, truth vs reference in the hover with the mocap-grade estimate (the goal)
