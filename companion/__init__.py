@@ -107,7 +107,7 @@ def fly(connect: str, mission, controller="msmc", *, settings=None, log_dir="log
     from companion.flight.qgc_plan import load_mission_or_plan as load_mission
     from companion.flight.settings import DEFAULT_PATH, load_settings
 
-    cfg, gains = load_settings(settings)
+    cfg, gains = load_settings(settings, control=options.get("control", "rates"))
     if isinstance(mission, (str, Path)):
         mission = load_mission(mission)
     if isinstance(controller, str):

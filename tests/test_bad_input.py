@@ -65,6 +65,28 @@ def test_msmc_thrust_limit_follows_the_thrust_model(companion_toml):
     assert gains.thrust_max == 30.0
 
 
+def test_the_torque_level_changes_only_the_keys_of_its_table(companion_toml):
+    """[msmc_torque] replaces its keys of the gains when the companion closes the torque level, nothing else,
+    and never at the rate level; its errors name its table."""
+    import dataclasses
+    import tomllib
+    path = companion_toml(flight_gains=True)
+    table = tomllib.loads(path.read_text())["msmc_torque"]
+    assert table, "config/companion.toml has no [msmc_torque] keys"
+    _, rates = load_settings(path)
+    _, torque = load_settings(path, control="torque")
+    assert dataclasses.replace(rates, **table) == torque
+    assert all(getattr(rates, key) != value for key, value in table.items())
+    for old, new, message in (("phi = 0.25 ", "phi = -1.0 ", "msmc_torque.phi: must be in"),
+                              ("k4 = 0.2 ", "k_4 = 0.2 ", "msmc_torque: unknown key 'k_4'")):
+        bad = companion_toml(flight_gains=True, replace=((old, new),))
+        with pytest.raises(ConfigError) as err:
+            load_settings(bad, control="torque")
+        assert str(bad) in str(err.value) and message in str(err.value)
+    with pytest.raises(ConfigError, match="control level must be one of rates, torque"):
+        load_settings(path, control="thrust")
+
+
 def test_controller_file_errors_name_the_controller_file(tmp_path, companion_toml):
     controller = tmp_path / "controller.toml"
     controller.write_text((REPO / "config" / "controller.toml").read_text().replace("k1 = 1.5 ", "k1 = -1.0 "))

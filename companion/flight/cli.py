@@ -124,7 +124,7 @@ def _main(argv: list[str] | None) -> int:
         print(f"companion: error: cannot import the companion ({exc}); see README.md, section Installing",
               file=sys.stderr)
         return EXIT_USAGE
-    cfg, gains = load_settings(args.config)
+    cfg, gains = load_settings(args.config, control=control)
     mission = load_mission(args.mission)
     if args.latency_compensation is not None:
         mode = args.latency_compensation

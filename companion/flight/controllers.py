@@ -48,8 +48,8 @@ def _vehicle_fields(name: str, vehicle) -> dict:
 def check_overlay_tables(config_path) -> None:
     """A gains overlay holds tables of config/controller.toml, or is a companion file (its tables):
     any other table is a misspelling that would otherwise fly the defaults."""
-    from companion.flight.settings import CompanionConfig
-    known = set(config.read_toml(config.CONFIG_DIR / "controller.toml"))
+    from companion.flight.settings import GAIN_TABLES, CompanionConfig
+    known = set(config.read_toml(config.CONFIG_DIR / "controller.toml")) | set(GAIN_TABLES)
     known |= {f.name for f in dataclasses.fields(CompanionConfig)}
     unknown = sorted(set(config.read_toml(config_path)) - known)
     if unknown:

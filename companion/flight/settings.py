@@ -2,7 +2,8 @@
 
 One file (the default or ``--config FILE``) holds the companion tables below; an
 optional ``[msmc]`` table in it overrides single keys of ``config/controller.toml``'s
-``[msmc]`` for the MAVLink path.
+``[msmc]``, and an optional ``[msmc_torque]`` table overrides keys of that result when the
+companion closes the torque level itself (``--control torque``).
 """
 
 from __future__ import annotations
@@ -156,7 +157,7 @@ class Zenoh:
 
 @dataclass(frozen=True)
 class CompanionConfig:
-    """Everything in config/companion.toml except [msmc]."""
+    """Everything in config/companion.toml except [msmc] and [msmc_torque]."""
 
     thrust_model: ThrustModel = field(default_factory=ThrustModel)
     limits: Limits = field(default_factory=Limits)
@@ -168,9 +169,15 @@ class CompanionConfig:
     zenoh: Zenoh = field(default_factory=Zenoh)
 
 
-def load_settings(path: str | Path | None = None,
-                  controller_path: str | Path = CONTROLLER_PATH) -> tuple[CompanionConfig, MsmcConfig]:
-    """(companion config, MSMC gains) from ``path`` (default config/companion.toml).
+CONTROL_LEVELS = ("rates", "torque")
+GAIN_TABLES = ("msmc", "msmc_torque")
+
+
+def load_settings(path: str | Path | None = None, controller_path: str | Path = CONTROLLER_PATH,
+                  control: str = "rates") -> tuple[CompanionConfig, MsmcConfig]:
+    """(companion config, MSMC gains) from ``path`` (default config/companion.toml) for the
+    ``control`` level: "rates" (PX4's rate loop closes the torque level) or "torque" (the MSMC's
+    attitude law (12) drives PX4's allocator, with ``[msmc_torque]`` on top of ``[msmc]``).
 
     The vehicle-specific tables ([thrust_model], [limits], [geofence]) and their keys must be in
     the file. ``controller_path``'s [msmc] is checked on its own first, so that its errors name
@@ -179,18 +186,24 @@ def load_settings(path: str | Path | None = None,
     """
     table = config.read_toml(path if path is not None else DEFAULT_PATH)
     path = Path(path) if path is not None else DEFAULT_PATH
-    overlay = table.pop("msmc", {})
-    if not isinstance(overlay, dict):
-        raise ConfigError(f"{path}: msmc: expected a table, got {overlay!r}")
+    if control not in CONTROL_LEVELS:
+        raise ConfigError(f"control level must be one of {', '.join(CONTROL_LEVELS)}, got {control!r}")
+    overlays = {name: table.pop(name, {}) for name in GAIN_TABLES}
+    for name, overlay in overlays.items():
+        if not isinstance(overlay, dict):
+            raise ConfigError(f"{path}: {name}: expected a table, got {overlay!r}")
     baselines = sorted(set(table) & {"cascade", "geometric", "cascade_px4_defaults"})
     if baselines:
-        raise ConfigError(f"{path}: [{baselines[0]}]: a companion file overlays only [msmc]; the baselines' "
-                          f"gains are {controller_path}'s")
+        raise ConfigError(f"{path}: [{baselines[0]}]: a companion file overlays only [msmc] and [msmc_torque]; "
+                          f"the baselines' gains are {controller_path}'s")
     companion = config.from_table(CompanionConfig, table, f"{path}:")
     base = config.load(MsmcConfig, controller_path, "msmc")
-    unknown = sorted(set(overlay) - {f.name for f in dataclasses.fields(MsmcConfig)})
-    if unknown:
-        raise ConfigError(f"{path}: msmc: unknown key '{unknown[0]}'")
-    changes = {"thrust_max": companion.thrust_model.thrust_max, **overlay}
+    known = {f.name for f in dataclasses.fields(MsmcConfig)}
+    for name, overlay in overlays.items():
+        unknown = sorted(set(overlay) - known)
+        if unknown:
+            raise ConfigError(f"{path}: {name}: unknown key '{unknown[0]}'")
+    changes = {"thrust_max": companion.thrust_model.thrust_max, **overlays["msmc"]}
     gains = config.replace(base, f"{path}: msmc", **changes)
-    return companion, gains
+    torque_gains = config.replace(gains, f"{path}: msmc_torque", **overlays["msmc_torque"])
+    return companion, torque_gains if control == "torque" else gains

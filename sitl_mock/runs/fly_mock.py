@@ -34,15 +34,20 @@ PACKAGES = Path(__file__).resolve().parents[2]     # the folder that holds compa
 def companion_config(path: Path, msmc: str = "", base: Path | None = None, flight_gains: bool = True) -> Path:
     """Write ``base`` (default config/companion.toml) to ``path`` with ``msmc`` (TOML lines) set in its [msmc].
 
-    A key of ``msmc`` that the base's [msmc] (the last table of the file) already sets replaces
-    that line; the others are added. ``flight_gains=False`` drops the base's own [msmc] keys, so
-    that the MSMC flies the paper's gains of config/controller.toml.
+    A key of ``msmc`` that the base's [msmc] already sets replaces that line; the others are added.
+    ``flight_gains=False`` drops the base's own [msmc] and [msmc_torque] keys, so that the MSMC flies
+    the paper's gains of config/controller.toml.
     """
     text = (base or CONFIG_DIR / "companion.toml").read_text()
-    header = "\n[msmc]\n"
-    head, table = text.split(header, 1) if header in text else (text, "")
+    chunks = re.split(r"(?m)^(?=\[)", text)             # the head, then one chunk per table
+    names = [re.match(r"\[([^\]]*)\]", c).group(1) if c.startswith("[") else None for c in chunks]
     if not flight_gains:
-        table = ""
+        chunks = [c if n not in ("msmc", "msmc_torque") else f"[{n}]\n" for c, n in zip(chunks, names)]
+    if "msmc" not in names:
+        chunks.append("[msmc]\n")
+        names.append("msmc")
+    i = names.index("msmc")
+    table = chunks[i]
     for line in (ln.strip() for ln in msmc.splitlines() if ln.strip()):
         key = re.escape(line.split("=", 1)[0].strip())
         own = re.compile(rf"^{key}\s*=.*$", re.M)
@@ -50,7 +55,8 @@ def companion_config(path: Path, msmc: str = "", base: Path | None = None, fligh
             table = own.sub(lambda _, line=line: line, table, count=1)
         else:
             table = table.rstrip("\n") + "\n" + line + "\n"
-    path.write_text(head + header + table.lstrip("\n") if (table or header in text) else head)
+    chunks[i] = table if i == len(chunks) - 1 else table.rstrip("\n") + "\n\n"
+    path.write_text("".join(chunks))
     return path
 
 
