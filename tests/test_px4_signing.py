@@ -25,6 +25,8 @@ BUILD = "2026-05"
 MISSIONS = ("paper_takeoff_hover_land", "circle", "figure8", "paper_stabilize")
 TOUCHDOWN_MAX = 0.5        # m/s by truth
 SPEED = 2.0                # PX4's speed factor of the mission flights (px4-sitl -s)
+CONCURRENCY = 4            # flights at a time: PX4 runs its threads at real-time priority as root, and more
+                           # instances than this beside another module's starve the companions on two cores
 LOGGED_ONLY = (350, 251, 253)   # DEBUG_FLOAT_ARRAY, NAMED_VALUE_FLOAT, STATUSTEXT: the log's own records
 ONE_LINE = {"none": "the vehicle signs its messages; give --signing-key",
             "other": "PX4 answers none of our signed commands: is the key the vehicle's?"}
@@ -49,7 +51,7 @@ def flights(tmp_path_factory):
                          name=f"key:{kind}") for kind in ("without_key", "other_key")]
     specs.append(FlightSpec("paper_takeoff_hover_land", setup="signed_lagging", build=BUILD, timeout=60.0,
                             companion_args=("--dry-run",), name="key:lagging"))
-    done = fly_many(specs, concurrency=len(specs), log_root=tmp_path_factory.mktemp("px4_signing"))
+    done = fly_many(specs, concurrency=CONCURRENCY, log_root=tmp_path_factory.mktemp("px4_signing"))
     return {f.spec.label: f for f in done}
 
 

@@ -25,6 +25,10 @@ Bounds, from physics and the goals, never from a run:
   and PX4 take its offboard-loss failsafe (Return on 2026-05 without RC, no earlier than COM_OF_LOSS_T); a
   killed companion the same, and its log reads. Until the failsafe PX4 holds the last torque: the vehicle
   never reaches the ground, and RECOVERY_S into the failsafe it descends no faster than MPC_Z_VEL_MAX_DN.
+  Both fly with COM_OF_LOSS_T = 0.3 s, as the companion advises for the torque level: a held hover torque
+  tilts the vehicle by tau t^2 / (2 J), 0.05 N m (the hover's torque scatter) over PX4's default 1 s is
+  1 rad on J = 0.025 kg m^2 (a vehicle flipped from 4.7 m hit the ground 2 s after a cut), over 0.3 s
+  0.09 rad.
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ MISSIONS = ("figure8", "circle", "paper_stabilize")       # paper_takeoff_hover_
 SPEED = 2.0                  # PX4's speed factor of the rates flight
 CONCURRENCY = 2              # beside the other real-PX4 modules' flights on the second xdist worker
 ACTION_DELAY = 3.0           # s into the mission phase
-COM_OF_LOSS_T = 1.0          # s, PX4's offboard-loss timeout
+COM_OF_LOSS_T = px4_sitl.TORQUE_OFFBOARD_LOSS_S    # s, PX4's offboard-loss timeout in the fault flights
 MOCAP_HOVER_MAX = 0.05       # m, truth vs reference in the hover with the mocap-grade estimate (the goal)
 MPC_Z_VEL_MAX_DN = 1.5       # m/s, the fastest descent of a PX4 position-controlled mode
 RECOVERY_S = 3.0             # s for PX4's position control to catch a vehicle left tilted by a held torque
@@ -74,8 +78,8 @@ FLIGHTS = {
                                      name="circle_zenoh_rates"),
     "link_cut": FlightSpec("paper_takeoff_hover_land", setup="zenoh_router", action="cut_link",
                            action_delay=ACTION_DELAY, tail=COM_OF_LOSS_T + 4.0, gcs=True, name="link_cut"),
-    "killed": FlightSpec("paper_takeoff_hover_land", setup="zenoh", action="sigkill", action_delay=ACTION_DELAY,
-                         tail=COM_OF_LOSS_T + 4.0, name="killed"),
+    "killed": FlightSpec("paper_takeoff_hover_land", setup="zenoh_short_loss", action="sigkill",
+                         action_delay=ACTION_DELAY, tail=COM_OF_LOSS_T + 4.0, name="killed"),
 }
 TORQUE = [f"{m}/torque" for m in MISSIONS] + ["hover/torque_mocap"]
 COMPLETED = TORQUE + ["circle/zenoh_rates"]

@@ -39,7 +39,16 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 
 from tools.px4_mocap import MocapSetup  # noqa: E402
-from tools.px4_sitl import GpsSetup, Px4Sitl, Setup, TruthRecorder, TruthTrace, ZenohSetup, start_px4  # noqa: E402
+from tools.px4_sitl import (  # noqa: E402
+    TORQUE_OFFBOARD_LOSS_S,
+    GpsSetup,
+    Px4Sitl,
+    Setup,
+    TruthRecorder,
+    TruthTrace,
+    ZenohSetup,
+    start_px4,
+)
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
@@ -91,7 +100,8 @@ SETUPS = {"gps": GpsSetup, "mocap": MocapSetup, "signed": SignedSetup,
           "signed_without_key": lambda: SignedSetup("none"), "signed_other_key": lambda: SignedSetup("other"),
           "signed_lagging": lambda: SignedSetup("vehicle", lag_s=120.0),
           "zenoh": ZenohSetup, "zenoh_mocap": lambda: ZenohSetup(MocapSetup()),
-          "zenoh_router": lambda: ZenohSetup(router=True)}
+          "zenoh_router": lambda: ZenohSetup(router=True, offboard_loss=TORQUE_OFFBOARD_LOSS_S),
+          "zenoh_short_loss": lambda: ZenohSetup(offboard_loss=TORQUE_OFFBOARD_LOSS_S)}
 
 
 def make_setup(name: str) -> Setup:

@@ -510,6 +510,7 @@ class GpsSetup(Setup):
 ZENOH_BUILD = "2026-05"
 ZENOH_PORT_BASE = 7450
 ZENOH_PUBLISHERS = ("vehicle_angular_velocity", "actuator_motors")
+TORQUE_OFFBOARD_LOSS_S = 0.3     # s, COM_OF_LOSS_T for the torque level (PX4 holds the last torque that long)
 
 
 def zenoh_port(instance: int) -> int:
@@ -589,15 +590,17 @@ def start_px4_zenoh(instance: int | None = None, port: int | None = None,
 class ZenohSetup(Setup):
     """Another setup (default: PX4 SIH as it boots, GPS-grade EKF2) with PX4's Zenoh bridge on (``enable_zenoh``
     after the base setup's ``prepare``): the companion flies through the bridge and reads PX4's actuator
-    parameters over the onboard MAVLink link."""
+    parameters over the onboard MAVLink link. ``offboard_loss`` [s] sets COM_OF_LOSS_T (None: PX4's 1 s)."""
 
     name = "zenoh"
 
     def __init__(self, base: Setup | None = None, port: int | None = None,
-                 publishers: tuple[str, ...] = ZENOH_PUBLISHERS, router: bool = False):
+                 publishers: tuple[str, ...] = ZENOH_PUBLISHERS, router: bool = False,
+                 offboard_loss: float | None = None):
         self.base = base if base is not None else GpsSetup()
         self.port, self.publishers = port, tuple(publishers)
         self.router = router            # a router of the setup's own that PX4 and the companion join
+        self.offboard_loss = offboard_loss
         self.bus = None
         self.name = "zenoh" if self.base.name == "gps" else f"zenoh_{self.base.name}"
         self.truth_rate_hz = self.base.truth_rate_hz
@@ -605,6 +608,8 @@ class ZenohSetup(Setup):
 
     def prepare(self, px4: Px4Sitl) -> Px4Sitl:
         px4 = self.base.prepare(px4)
+        if self.offboard_loss is not None:
+            px4_command(px4, "param", "set", "COM_OF_LOSS_T", f"{self.offboard_loss:g}")
         self.port = enable_zenoh(px4, self.port, self.publishers)
         return px4
 
@@ -631,4 +636,4 @@ class ZenohSetup(Setup):
 
     def report(self) -> dict:
         return {**self.base.report(), "zenoh_locator": f"tcp/127.0.0.1:{self.port}",
-                "zenoh_publishers_added": list(self.publishers)}
+                "zenoh_publishers_added": list(self.publishers), "com_of_loss_t": self.offboard_loss}
