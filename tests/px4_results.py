@@ -45,7 +45,8 @@ class Result:
 
     def describe(self) -> str:
         f = self.flight
-        return (f"{f.spec.label}: exit {f.returncode} {f.error}\n" + f.stdout[-2500:] + f.stderr[-800:]
+        again = f" (flown again; {f.reflown})" if f.reflown else ""
+        return (f"{f.spec.label}: exit {f.returncode} {f.error}{again}\n" + f.stdout[-2500:] + f.stderr[-800:]
                 + "\n" + "\n".join(f.px4_log.splitlines()[-15:]))
 
     def rate_figures(self) -> dict:

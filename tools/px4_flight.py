@@ -227,6 +227,7 @@ class Px4Flight:
     gcs_heartbeats: list = field(default_factory=list)
     setup_report: dict = field(default_factory=dict)
     error: str = ""
+    reflown: str = ""                    # why this is a second flight of its spec (``simulator_fault``)
 
     def line_time(self, needle: str) -> float | None:
         """Wall time of the first stdout line containing ``needle``."""
@@ -321,7 +322,7 @@ def load_flight(log_dir: str | Path) -> Px4Flight:
     flight = Px4Flight(spec, meta["returncode"], "".join(t for _, t in lines), "",
                        log_dir / meta["log"] if meta["log"] else None, truth, (log_dir / "px4.log").read_text(),
                        meta["instance"], meta["wall_time"], lines, meta["action_time"], meta["exit_time"],
-                       error=meta["error"])
+                       error=meta["error"], reflown=meta.get("reflown", ""))
     return flight
 
 
@@ -335,7 +336,8 @@ def _save(flight: Px4Flight, log_dir: Path) -> None:
         "build": spec.build, "speed": spec.speed,
         "returncode": flight.returncode, "error": flight.error, "instance": flight.instance,
         "action_time": flight.action_time, "exit_time": flight.exit_time, "wall_time": flight.wall_time,
-        "setup_report": flight.setup_report, "log": flight.log_path.name if flight.log_path else None}, indent=1))
+        "setup_report": flight.setup_report, "log": flight.log_path.name if flight.log_path else None,
+        "reflown": flight.reflown}, indent=1))
     if flight.truth is not None:
         tr = flight.truth
         np.savez(log_dir / "truth.npz", time=tr.time, position=tr.position, velocity=tr.velocity, q=tr.q,
@@ -377,9 +379,30 @@ def _act(proc, flight: Px4Flight, gcs: Gcs | None, setup: Setup) -> None:
         setup.cut_link()
 
 
+SIMULATOR_FAULTS = ("No valid data from Baro", "No valid data from Compass")
+
+
+def simulator_fault(flight: Px4Flight) -> str | None:
+    """PX4's line saying that SITL's own simulated sensors stopped once the vehicle was armed, or None.
+
+    SIH's baro and magnetometer simulation (with the battery's) fell silent in about 1 of 50 flights under
+    load, on both builds and over both links; EKF2 then loses its height and heading and the vehicle goes where
+    the estimate drifts. The companion has no part in it: it talks to PX4 only through MAVLink or Zenoh.
+    """
+    log = flight.px4_log
+    armed = log.find("Armed by external command")
+    if armed < 0:
+        return None
+    return next((line.strip() for line in log[armed:].splitlines() if any(f in line for f in SIMULATOR_FAULTS)),
+                None)
+
+
 def fly_many(specs: list[FlightSpec], concurrency: int = 6, stagger: float = 1.0,
              log_root: Path | None = None) -> list[Px4Flight]:
-    """Fly every spec, ``concurrency`` at a time (PX4 runs in real time), starts ``stagger`` s apart."""
+    """Fly every spec, ``concurrency`` at a time (PX4 runs in real time), starts ``stagger`` s apart.
+
+    A flight whose PX4 shows a ``simulator_fault`` is flown once more (its first directory stays, with
+    ``_fault`` appended); the second flight carries the fault's line in ``reflown``."""
     log_root = Path(log_root or tempfile.mkdtemp(prefix="px4_flights_"))
     lock = threading.Lock()
     next_start = [time.monotonic()]
@@ -391,7 +414,16 @@ def fly_many(specs: list[FlightSpec], concurrency: int = 6, stagger: float = 1.0
             next_start[0] = max(next_start[0], time.monotonic()) + stagger
         if wait > 0:
             time.sleep(wait)
-        return fly_px4(spec, log_root / f"{i:02d}_{spec.label.replace('/', '_')}")
+        log_dir = log_root / f"{i:02d}_{spec.label.replace('/', '_')}"
+        flight = fly_px4(spec, log_dir)
+        fault = simulator_fault(flight)
+        if fault is None:
+            return flight
+        log_dir.rename(log_dir.with_name(log_dir.name + "_fault"))
+        flight = fly_px4(spec, log_dir)
+        flight.reflown = f"PX4 SITL's first flight: {fault}"
+        _save(flight, log_dir)
+        return flight
 
     with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
         return list(pool.map(run, enumerate(specs)))
