@@ -204,6 +204,12 @@ class FlightSpec:
         return self.name or f"{self.mission}/{self.controller}" + (f"/{self.action}" if self.action else "")
 
     @property
+    def load(self) -> float:
+        """Units of the machine's PX4 load budget (``tools.px4_sitl.LoadSlots``): PX4's speed factor, and at
+        least 2 through the Zenoh bridge, where the companion runs at 250 Hz in real time."""
+        return max(self.speed, 2.0) if self.setup.startswith("zenoh") else self.speed
+
+    @property
     def companion_speed(self) -> tuple[str, ...]:
         return ("--speed", f"{self.speed:g}") if self.speed != 1.0 else ()
 
@@ -255,7 +261,7 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
     px4 = truth = gcs = proc = None
     flight = Px4Flight(spec, None, "", "", None, None, "", -1, 0.0)
     try:
-        px4 = start_px4(build=spec.build, speed=spec.speed)
+        px4 = start_px4(build=spec.build, speed=spec.speed, load=spec.load)
         flight.instance = px4.instance
         px4 = setup.prepare(px4)
         truth = TruthRecorder(px4, rate_hz=setup.truth_rate_hz)

@@ -147,6 +147,51 @@ def _ports_free(instance: int) -> bool:
     return True
 
 
+LOAD_BUDGET_ENV = "PX4_SITL_LOAD_BUDGET"
+LOAD_BUDGET = 8          # units of load of all PX4 instances at once on this machine: one unit is a PX4 at -s 1
+
+
+class LoadSlots:
+    """Slots of the machine-wide PX4 load budget, held from a PX4's boot to its stop (file locks in LOCK_DIR,
+    so that every process of a test session shares them).
+
+    PX4 SITL runs its threads at SCHED_FIFO up to priority 99 when it may (as root): more instances than the
+    cores can carry starve every normal process, the companions under test among them, and real-time flights
+    tilt. A PX4 at ``-s N`` takes N units (rounded up); the budget is ``PX4_SITL_LOAD_BUDGET`` (default
+    LOAD_BUDGET), and a PX4 waits for its units, all or none, so no two waiters hold parts of each other's.
+    """
+
+    def __init__(self, units: float, timeout: float = 1800.0):
+        budget = int(os.environ.get(LOAD_BUDGET_ENV, LOAD_BUDGET))
+        self.units = max(1, min(budget, math.ceil(units - 1e-9)))
+        self._handles: list = []
+        LOCK_DIR.mkdir(parents=True, exist_ok=True)
+        deadline = time.monotonic() + timeout
+        while not self._take(budget):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no {self.units} of {budget} PX4 load units came free in {timeout:g} s")
+            time.sleep(0.2)
+
+    def _take(self, budget: int) -> bool:
+        for slot in range(budget):
+            handle = open(LOCK_DIR / f"load-{slot}.lock", "w")
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                handle.close()
+                continue
+            self._handles.append(handle)
+            if len(self._handles) == self.units:
+                return True
+        self.release()
+        return False
+
+    def release(self) -> None:
+        for handle in self._handles:
+            handle.close()
+        self._handles = []
+
+
 def reserve_instance(first: int = 20, last: int = 99):
     """(instance, lock file handle) of a free instance in [first, last]; keep the handle while it runs."""
     LOCK_DIR.mkdir(parents=True, exist_ok=True)
@@ -176,6 +221,7 @@ class Px4Sitl:
     _lock: object = field(default=None, repr=False)
     build: str | None = None
     zenoh_port: int | None = None       # the port of its Zenoh client's locator, once enable_zenoh has set one
+    _load: LoadSlots | None = field(default=None, repr=False)
 
     @property
     def ports(self) -> dict[str, int]:
@@ -221,6 +267,9 @@ class Px4Sitl:
         if self._lock is not None:
             self._lock.close()
             self._lock = None
+        if self._load is not None:
+            self._load.release()
+            self._load = None
 
     def _kill(self) -> None:
         """Stop this instance's PX4 if it still runs. A PX4 killed earlier (a test's SIGKILL) may have left
@@ -246,24 +295,27 @@ class Px4Sitl:
 
 def start_px4(instance: int | None = None, workdir: Path | None = None, speed: float | None = None,
               model: str = "sihsim_quadx", script: Path | None = None, timeout: float = 60.0,
-              build: str | None = None) -> Px4Sitl:
+              build: str | None = None, load: float | None = None) -> Px4Sitl:
     """Boot PX4 SITL (fresh parameters unless ``workdir`` holds some) and return once it is up.
 
     ``build``: the PX4 build (``-b BUILD`` of the script: ``2025-03``, ``2026-05``); None is the script's default.
+    ``load``: the units of ``LoadSlots`` it waits for and holds until ``stop`` (default: its speed factor).
     """
     script = script or px4_sitl_script()
     if script is None:
         raise RuntimeError(missing_reason())
+    slots = LoadSlots(load if load is not None else float(speed or 1.0))
     lock = None
-    if instance is None:
-        instance, lock = reserve_instance()
     try:
+        if instance is None:
+            instance, lock = reserve_instance()
         pid, work = _boot(script, instance, workdir, float(speed or 1.0), model, timeout, build)
     except RuntimeError:
         if lock is not None:
             lock.close()
+        slots.release()
         raise
-    return Px4Sitl(instance, pid, work, script, float(speed or 1.0), model, lock, build)
+    return Px4Sitl(instance, pid, work, script, float(speed or 1.0), model, lock, build, _load=slots)
 
 
 def _boot(script: Path, instance: int, workdir: Path | None, speed: float, model: str,

@@ -1,0 +1,62 @@
+"""The real-PX4 harness: a machine-wide budget of PX4 load (``tools.px4_sitl.LoadSlots``), and a spec flown
+once more only when PX4 SITL's own simulated sensors stopped in flight (``tools.px4_flight.simulator_fault``),
+never for what the companion did."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from tools import px4_sitl
+from tools.px4_flight import FlightSpec, Px4Flight, simulator_fault
+
+BOOT = "INFO  [commander] Ready for takeoff!\nINFO  [mavlink] partner IP: 127.0.0.1\n"
+ARMED = "INFO  [commander] Armed by external command\nINFO  [commander] Takeoff detected\n"
+BARO = "WARN  [health_and_arming_checks] Preflight Fail: No valid data from Baro 0\n"
+
+
+def flight(px4_log: str) -> Px4Flight:
+    return Px4Flight(FlightSpec("circle"), 1, "", "", None, None, px4_log, 20, 10.0)
+
+
+def test_a_sensor_dropout_in_flight_is_the_simulators():
+    assert simulator_fault(flight(BOOT + ARMED + BARO + "WARN  [failsafe] Failsafe activated\n")) == BARO.strip()
+
+
+def test_anything_else_is_the_flights_own_outcome():
+    assert simulator_fault(flight(BARO + BOOT + ARMED)) is None           # before arming: SITL still booting
+    assert simulator_fault(flight(BOOT + BARO)) is None                   # never armed
+    assert simulator_fault(flight(BOOT + ARMED + "WARN  [failsafe] Failsafe activated\n"
+                                  "INFO  [navigator] RTL: land at destination\n")) is None
+
+
+def test_px4_instances_wait_for_their_share_of_the_load_budget(tmp_path, monkeypatch):
+    monkeypatch.setattr(px4_sitl, "LOCK_DIR", tmp_path)
+    monkeypatch.setenv(px4_sitl.LOAD_BUDGET_ENV, "3")
+    at_two = px4_sitl.LoadSlots(2.0)                 # a PX4 at -s 2
+    released = []
+
+    def release_later():
+        time.sleep(0.5)
+        released.append(time.monotonic())
+        at_two.release()
+
+    threading.Thread(target=release_later).start()
+    one = px4_sitl.LoadSlots(1.0)                     # fits beside it at once
+    assert not released
+    other = px4_sitl.LoadSlots(1.5)                   # 2 units: waits for the first to stop
+    assert released and time.monotonic() >= released[0]
+    assert (one.units, other.units) == (1, 2)
+    one.release()
+    other.release()
+    whole = px4_sitl.LoadSlots(9.0)
+    assert whole.units == 3                           # never more than the budget
+    whole.release()
+    with pytest.raises(RuntimeError, match="no 3 of 3 PX4 load units came free"):
+        held = px4_sitl.LoadSlots(1.0)
+        try:
+            px4_sitl.LoadSlots(3.0, timeout=0.3)
+        finally:
+            held.release()
