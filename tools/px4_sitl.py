@@ -148,7 +148,7 @@ def _ports_free(instance: int) -> bool:
 
 
 LOAD_BUDGET_ENV = "PX4_SITL_LOAD_BUDGET"
-LOAD_BUDGET = 8          # units of load of all PX4 instances at once on this machine: one unit is a PX4 at -s 1
+LOAD_BUDGET = 10         # units of load of all PX4 instances at once on this machine: one unit is a PX4 at -s 1
 
 
 class LoadSlots:
