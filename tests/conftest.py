@@ -16,9 +16,10 @@ REPO = Path(__file__).resolve().parent.parent
 def pytest_collection_modifyitems(config, items):
     """Under ``--dist loadgroup`` (``make test``) the tests spread over the workers one by one, except those
     that share a module-scoped fixture (a flight, a PX4, a fresh venv), which stay on one worker so that
-    the fixture is set up once, and the real-PX4 modules, each on one worker as a whole (PX4 runs in real
-    time: no more of them at once than before). The real-PX4 tests are marked ``px4``: ``make test`` runs them
-    in a session of their own, so that PX4's real-time flights never share the cores with three workers."""
+    the fixture is set up once, and the real-PX4 modules, each on one worker as a whole. The real-PX4 tests
+    are marked ``px4``: ``make test`` runs them in a session of their own, so that PX4's real-time flights
+    never share the cores with the lockstep workers; how many PX4 fly at once is the machine-wide budget of
+    ``tools.px4_sitl.LoadSlots``."""
     for item in items:
         info = getattr(item, "_fixtureinfo", None)
         shared = info is not None and any(d.scope == "module" for defs in info.name2fixturedefs.values() for d in defs)

@@ -63,7 +63,7 @@ pytestmark = [pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_
 
 MISSIONS = ("figure8", "circle", "paper_stabilize")       # paper_takeoff_hover_land: with the mocap estimate
 SPEED = 2.0                  # PX4's speed factor of the rates flight
-CONCURRENCY = 2              # beside the other real-PX4 modules' flights on the second xdist worker
+CONCURRENCY = 2              # at most, beside the other real-PX4 modules (all within tools.px4_sitl.LoadSlots)
 ACTION_DELAY = 3.0           # s into the mission phase
 COM_OF_LOSS_T = px4_sitl.TORQUE_OFFBOARD_LOSS_S    # s, PX4's offboard-loss timeout in the fault flights
 MOCAP_HOVER_MAX = 0.05       # m, truth vs reference in the hover with the mocap-grade estimate (the goal)
