@@ -25,10 +25,10 @@ Bounds, from physics and the goals, never from a run:
   and PX4 take its offboard-loss failsafe (Return on 2026-05 without RC, no earlier than COM_OF_LOSS_T); a
   killed companion the same, and its log reads. Until the failsafe PX4 holds the last torque: the vehicle
   never reaches the ground, and RECOVERY_S into the failsafe it descends no faster than MPC_Z_VEL_MAX_DN.
-  Both fly with COM_OF_LOSS_T = 0.3 s, as the companion advises for the torque level: a held hover torque
-  tilts the vehicle by tau t^2 / (2 J), 0.05 N m (the hover's torque scatter) over PX4's default 1 s is
-  1 rad on J = 0.025 kg m^2 (a vehicle flipped from 4.7 m hit the ground 2 s after a cut), over 0.3 s
-  0.09 rad.
+  Both fly with COM_OF_LOSS_T = 0.5 s, the longest the companion advises for the torque level: a held hover
+  torque tilts the vehicle by tau t^2 / (2 J), 0.05 N m (the hover's torque scatter) over PX4's default 1 s is
+  1 rad on J = 0.025 kg m^2 (a vehicle flipped from 4.7 m hit the ground 2 s after a cut), over 0.5 s
+  0.25 rad. (At 0.3 s a loaded machine's gaps in PX4's Zenoh reception refused OFFBOARD before take-off.)
 """
 
 from __future__ import annotations

@@ -205,9 +205,10 @@ class FlightSpec:
 
     @property
     def load(self) -> float:
-        """Units of the machine's PX4 load budget (``tools.px4_sitl.LoadSlots``): PX4's speed factor, and at
-        least 2 through the Zenoh bridge, where the companion runs at 250 Hz in real time."""
-        return max(self.speed, 2.0) if self.setup.startswith("zenoh") else self.speed
+        """Units of the machine's PX4 load budget (``tools.px4_sitl.LoadSlots``): PX4's speed factor, twice that
+        through the Zenoh bridge, where the companion runs at 250 Hz (12 % of a core in real time, about what
+        PX4 and its bridge take)."""
+        return 2.0 * self.speed if self.setup.startswith("zenoh") else self.speed
 
     @property
     def companion_speed(self) -> tuple[str, ...]:

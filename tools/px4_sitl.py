@@ -562,7 +562,7 @@ class GpsSetup(Setup):
 ZENOH_BUILD = "2026-05"
 ZENOH_PORT_BASE = 7450
 ZENOH_PUBLISHERS = ("vehicle_angular_velocity", "actuator_motors")
-TORQUE_OFFBOARD_LOSS_S = 0.3     # s, COM_OF_LOSS_T for the torque level (PX4 holds the last torque that long)
+TORQUE_OFFBOARD_LOSS_S = 0.5     # s, COM_OF_LOSS_T for the torque level (PX4 holds the last torque that long)
 
 
 def zenoh_port(instance: int) -> int:
