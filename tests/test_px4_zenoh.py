@@ -70,6 +70,7 @@ MOCAP_HOVER_MAX = 0.05       # m, truth vs reference in the hover with the mocap
 MPC_Z_VEL_MAX_DN = 1.5       # m/s, the fastest descent of a PX4 position-controlled mode
 RECOVERY_S = 3.0             # s for PX4's position control to catch a vehicle left tilted by a held torque
 SIH_INERTIA = np.array([0.025, 0.025, 0.030])     # kg m^2, sihsim_quadx
+FAULT_TAIL = COM_OF_LOSS_T + RECOVERY_S + 3.0     # s PX4 runs on after a fault: its 1 Hz heartbeat, a margin
 
 FLIGHTS = {
     **{f"{m}/torque": FlightSpec(m, setup="zenoh", name=f"{m}_torque") for m in MISSIONS},
@@ -77,9 +78,9 @@ FLIGHTS = {
     "circle/zenoh_rates": FlightSpec("circle", setup="zenoh", companion_args=("--control", "rates"),
                                      name="circle_zenoh_rates"),
     "link_cut": FlightSpec("paper_takeoff_hover_land", setup="zenoh_router", action="cut_link",
-                           action_delay=ACTION_DELAY, tail=COM_OF_LOSS_T + 4.0, gcs=True, name="link_cut"),
+                           action_delay=ACTION_DELAY, tail=FAULT_TAIL, gcs=True, name="link_cut"),
     "killed": FlightSpec("paper_takeoff_hover_land", setup="zenoh_short_loss", action="sigkill",
-                         action_delay=ACTION_DELAY, tail=COM_OF_LOSS_T + 4.0, name="killed"),
+                         action_delay=ACTION_DELAY, tail=FAULT_TAIL, name="killed"),
 }
 TORQUE = [f"{m}/torque" for m in MISSIONS] + ["hover/torque_mocap"]
 COMPLETED = TORQUE + ["circle/zenoh_rates"]
@@ -207,4 +208,5 @@ def assert_px4_recovers(r: Result, t_failsafe: float) -> None:
     after = truth.time > r.flight.action_time
     assert np.min(ground - truth.position[after, 2]) > 0.5, "the vehicle hit the ground before PX4 took over"
     settled = truth.time > t_failsafe + RECOVERY_S / r.flight.spec.speed
+    assert settled.any(), f"SIH's truth ends before {RECOVERY_S} s into the failsafe"
     assert np.max(truth.velocity[settled, 2]) <= MPC_Z_VEL_MAX_DN, "the vehicle fell under PX4's failsafe"
