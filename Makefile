@@ -22,15 +22,15 @@ demo: setup
 
 # Two sessions. The lockstep tests on three workers for two cores: a lockstep flight leaves its core idle while
 # its two processes wait for each other's datagrams, and a third worker fills those gaps (tests/conftest.py
-# keeps shared fixtures on one worker). Then the real-PX4 tests (marker px4) on three workers, each module once
-# per PX4 build: PX4 flies in real time (or at its speed factor), so what bounds the load is the machine-wide
-# budget of PX4 instances (tools/px4_sitl.LoadSlots), and the third worker keeps it filled while another
-# module flies one PX4 at a time. ruff checks the code first. All run; any failing fails.
+# keeps shared fixtures on one worker). Then the real-PX4 tests (marker px4) on two workers, each module once
+# per PX4 build: PX4 flies in real time (or at its speed factor), within a machine-wide budget of PX4 instances
+# (tools/px4_sitl.LoadSlots). A third worker kept the budget fuller (318 s against 368 s) but its own load made
+# PX4 lose Zenoh setpoints for a second. ruff checks the code first. All run; any failing fails.
 test: setup
 	status=0; \
 	$(PY) -m ruff check --quiet . || status=1; \
 	$(PY) -m pytest -q -n 3 --dist loadgroup -m "not px4" || status=1; \
-	$(PY) -m pytest -q -n 3 --dist loadgroup -m px4 || status=1; \
+	$(PY) -m pytest -q -n 2 --dist loadgroup -m px4 || status=1; \
 	exit $$status
 
 bench: setup

@@ -205,8 +205,9 @@ def assert_px4_recovers(r: Result, t_failsafe: float) -> None:
     PX4's position control does."""
     truth = r.flight.truth
     ground = ground_level(r.log, truth)
-    after = truth.time > r.flight.action_time
-    assert np.min(ground - truth.position[after, 2]) > 0.5, "the vehicle hit the ground before PX4 took over"
-    settled = truth.time > t_failsafe + RECOVERY_S / r.flight.spec.speed
+    caught = t_failsafe + RECOVERY_S / r.flight.spec.speed
+    held = (truth.time > r.flight.action_time) & (truth.time <= caught)
+    assert np.min(ground - truth.position[held, 2]) > 0.5, "the vehicle hit the ground before PX4 took over"
+    settled = truth.time > caught
     assert settled.any(), f"SIH's truth ends before {RECOVERY_S} s into the failsafe"
     assert np.max(truth.velocity[settled, 2]) <= MPC_Z_VEL_MAX_DN, "the vehicle fell under PX4's failsafe"

@@ -411,9 +411,9 @@ class Companion:
         hold = params.get(OFFBOARD_LOSS_TIMEOUT, math.nan)
         if hold > HELD_TORQUE_WARN_S:
             self.say(f"PX4 applies the last torque for {OFFBOARD_LOSS_TIMEOUT} = {hold:g} s after setpoints stop (a "
-                     f"dead companion, a lost link) before its failsafe: {OFFBOARD_LOSS_TIMEOUT} = {HELD_TORQUE_WARN_S:g} s "
-                     "limits how far the vehicle tilts and sinks meanwhile (much shorter, and a busy link's gaps "
-                     "trip it)", level=logging.WARNING)
+                     f"dead companion, a lost link) before its failsafe: {OFFBOARD_LOSS_TIMEOUT} = "
+                     f"{HELD_TORQUE_WARN_S:g} s limits how far the vehicle tilts and sinks meanwhile (much shorter, "
+                     "and a busy link's gaps trip it)", level=logging.WARNING)
         for msg in self.link.receive():         # what arrived meanwhile: bookkeeping only, too old to fly on
             self.router.route(msg, time.monotonic())
         return True
