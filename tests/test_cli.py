@@ -15,6 +15,8 @@ ROOT = Path(__file__).resolve().parent.parent
     (["--connect", "udp:127.0.0.1:14550", "--rate", "500"], "--rate"),
     (["--rate", "50"], "--connect"),
     (["--connect", "udp:127.0.0.1:14550", "--sysid", "0"], "--sysid"),
+    (["--connect", "udp:127.0.0.1:14550", "--realtime", "99"], "--realtime"),
+    (["--connect", "udp:127.0.0.1:14550", "--realtime", "high"], "--realtime"),
     (["--connect", "udp:127.0.0.1:14550", "--live-udp", "nohost"], "--live-udp"),
     (["--connect", "udp:127.0.0.1:14550", "--mission", "no_such_mission"], "shipped missions are circle, figure8"),
     (["--connect", "udp:127.0.0.1:14550", "--config", "/nonexistent/c.toml"], "no such file"),

@@ -109,11 +109,13 @@ class NatNetSetup(MocapSetup):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "companion.mocap.cli", "run", "--connect",
              f"udpout:127.0.0.1:{px4.ports['display_local']}", "--sysid", str(px4.sysid), "--source",
-             f"optitrack://127.0.0.1:{self.server.command_port}?interface_ip=127.0.0.1", "--body", BODY],
+             f"optitrack://127.0.0.1:{self.server.command_port}?interface_ip=127.0.0.1", "--body", BODY,
+             *px4_sitl.companion_realtime_args()],
             cwd=px4_sitl.REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1"))
 
         def read():
+            px4_sitl.harness_thread_realtime()
             for line in self.proc.stdout:
                 self.lines.append((time.time(), line))
 

@@ -52,7 +52,7 @@ FAILSAFE = "Failsafe activated"   # PX4's log line when it takes a failsafe acti
 
 def _start(args, log_dir: Path):
     return subprocess.Popen([*COMPANION, "--controller", "cascade", "--speed", f"{SPEED:g}", "--log-dir", str(log_dir),
-                             *args], cwd=REPO,
+                             *px4_sitl.companion_realtime_args(), *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
 
 

@@ -47,6 +47,8 @@ from tools.px4_sitl import (  # noqa: E402
     TruthRecorder,
     TruthTrace,
     ZenohSetup,
+    companion_realtime_args,
+    harness_thread_realtime,
     start_px4,
 )
 
@@ -139,6 +141,7 @@ class Gcs:
             pass
 
     def _run(self) -> None:
+        harness_thread_realtime()
         next_hb = next_sticks = 0.0
         while not self._stop.is_set():
             now = time.time()
@@ -246,7 +249,7 @@ def _companion_command(spec: FlightSpec, px4: Px4Sitl, log_dir: Path, setup: Set
         ["--config", str(setup.companion_config)]
     return [sys.executable, "-m", "companion.flight.cli", "--connect", setup.connect(px4), "--yes", "--mission",
             spec.mission, "--controller", spec.controller, "--log-dir", str(log_dir), *spec.companion_speed, *config,
-            *setup.arguments(px4), *spec.companion_args]
+            *companion_realtime_args(), *setup.arguments(px4), *spec.companion_args]
 
 
 def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: bool = False,
@@ -361,6 +364,7 @@ def _read_lines(proc, flight: Px4Flight, gcs: Gcs | None, setup: Setup) -> None:
     """Collect the companion's stdout with wall stamps and take the spec's action when due."""
     spec = flight.spec
     timer = None
+    harness_thread_realtime()                        # the lines' stamps time the spec's action
     for line in proc.stdout:
         flight.lines.append((time.time(), line))
         if spec.action is not None and timer is None and "phase: mission" in line:

@@ -35,6 +35,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2
 
+from companion.flight.scheduling import set_realtime
 from companion.mavlink import codec
 from companion.mavlink.px4 import Mode
 from companion.mocap.bridge import RENAMED
@@ -190,6 +191,32 @@ class LoadSlots:
         for handle in self._handles:
             handle.close()
         self._handles = []
+
+
+# The companions under test and the harness's own threads (SIH's truth, the mocap feed, the GCS) run at
+# SCHED_FIFO below PX4's threads (its control 99, its MAVLink 50) where PX4's do, so that no normal-priority
+# process on a shared test machine delays them: on a vehicle the companion has its own processor.
+COMPANION_PRIORITY = 35
+HARNESS_PRIORITY = 30
+
+
+def realtime_permitted(priority: int = COMPANION_PRIORITY) -> bool:
+    """True if this process may run threads at SCHED_FIFO ``priority`` (root, as PX4 SITL then does, or an
+    RLIMIT_RTPRIO that high)."""
+    import resource
+    return hasattr(os, "sched_setscheduler") and (
+        os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= priority)
+
+
+def companion_realtime_args() -> tuple[str, ...]:
+    """The companion's ``--realtime`` for a flight under test, where permitted (else none)."""
+    return ("--realtime", str(COMPANION_PRIORITY)) if realtime_permitted() else ()
+
+
+def harness_thread_realtime() -> None:
+    """Move the calling thread to SCHED_FIFO HARNESS_PRIORITY where permitted; else leave it as it is."""
+    if realtime_permitted(HARNESS_PRIORITY):
+        set_realtime(HARNESS_PRIORITY)
 
 
 def reserve_instance(first: int = 20, last: int = 99):
@@ -475,6 +502,7 @@ class TruthRecorder:
                                             0, 0, 0, 0, 0)
 
     def _run(self) -> None:
+        harness_thread_realtime()                    # stamps on receipt: no other process may delay them
         parser, decoder = codec.Parser(), codec.Decoder()
         next_request = time.monotonic() + self.RATE_RETRY_S
         while not self._stop.is_set():

@@ -31,6 +31,7 @@ from companion.flight.interrupts import Interrupts
 from companion.flight.live import LiveStream
 from companion.flight.mission import Mission
 from companion.flight.operator import Operator
+from companion.flight.scheduling import set_realtime
 from companion.flight.sequence import Action, ActionKind, Command, FlightSequence, Phase, SetpointKind
 from companion.flight.settings import CompanionConfig
 from companion.mavlink import codec
@@ -78,6 +79,7 @@ class Options:
     speed: float = 1.0                 # the autopilot's seconds per wall second (--speed)
     control: str = "rates"             # "rates" (body rates + thrust) or "torque" (Zenoh: torque + thrust)
     parameters: str | None = None      # MAVLink connection the torque level reads CA_*/SIH_* over (--parameters)
+    realtime: int | None = None        # SCHED_FIFO priority of the process (--realtime), None: normal priority
 
     @property
     def zenoh(self) -> bool:
@@ -105,6 +107,7 @@ class Companion:
         self.timesync = TimeSync()
         self.step = ControlStep(controller, cfg, options.rate, self.timesync, self.status, options.control)
         self.operator = Operator(options.quiet, options.log_level)
+        self.scheduling = ""                         # what --realtime gave, said once the log is open
         self.interrupts = Interrupts()
         self.log_path = new_log_path(options.log_dir)
         self.tlog: TlogWriter | None = None
@@ -130,6 +133,11 @@ class Companion:
     # -- lifecycle ---------------------------------------------------------------------------
     def run(self) -> int:
         """Open the link (a LinkError leaves no log behind), then the log, then fly."""
+        if self.opt.realtime is not None:          # before the link starts its threads, which inherit it
+            refused = set_realtime(self.opt.realtime)
+            self.scheduling = (f"scheduling: SCHED_FIFO priority {self.opt.realtime}" if refused is None else
+                               f"scheduling: --realtime {self.opt.realtime} refused, {refused}; flying at normal "
+                               "priority")
         signing = self.signing_store = None
         if self.opt.signing_key is not None:
             from companion.mavlink.signing import open_signing
@@ -173,6 +181,8 @@ class Companion:
             self.say(f"link: {self.opt.connect}, local UDP port {local[1]}", log=False)
         for line in report.settings_lines(self.cfg, self.step.controller, self.opt.config_file):
             self.say(line)
+        if self.scheduling:
+            self.say(self.scheduling, level=logging.WARNING if "refused" in self.scheduling else logging.INFO)
         self.step.warm_up(self.flight)
         if not self._wait_heartbeat():
             return EXIT_ABORTED

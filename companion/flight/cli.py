@@ -11,11 +11,13 @@ import socket
 import sys
 
 from companion.console import EXIT_USAGE, Parser, baud_rate, name_or_file, number, run, writable_dir
+from companion.flight.scheduling import REALTIME_PRIORITIES
 
 _rate = number(1.0, 250.0, float, "Hz")
 _id = number(1, 255, int)
 _repeat = number(1, 100_000, int, "missions")
 _speed = number(0.1, 10.0, float)
+_realtime = number(*REALTIME_PRIORITIES, int)
 
 
 def _latency(text: str) -> str:
@@ -88,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the autopilot's clock runs N times the wall clock (a simulator's speed factor, px4-sitl -s "
                         "N): the watchdogs for a silent link (telemetry stale, heartbeat lost) and our heartbeat "
                         "period are divided by N; control runs on the autopilot's time anyway (default 1)")
+    p.add_argument("--realtime", type=_realtime, default=None, metavar="PRIORITY",
+                   help="run at SCHED_FIFO PRIORITY (1-98; root or CAP_SYS_NICE), so that no other process on the "
+                        "computer delays the control loop (default: normal priority)")
     p.add_argument("--quiet", action="store_true", help="no operator output on stdout")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
                    help="least severe lines shown and written (default info)")
@@ -144,7 +149,7 @@ def _main(argv: list[str] | None) -> int:
                       sysid=args.sysid, compid=args.compid, baud=args.baud, dry_run=args.dry_run, yes=args.yes,
                       live_udp=args.live_udp, quiet=args.quiet, log_level=args.log_level, log_file=args.log_file,
                       repeat=args.repeat, signing_key=args.signing_key, speed=args.speed, control=control,
-                      parameters=args.parameters,
+                      parameters=args.parameters, realtime=args.realtime,
                       config_file=str(args.config) if args.config else f"{DEFAULT_PATH} (default)")
     try:
         return Companion(options, cfg, controller, mission).run()

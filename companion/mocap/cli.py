@@ -25,7 +25,8 @@ import sys
 import threading
 import time
 
-from companion.console import baud_rate
+from companion.console import baud_rate, number
+from companion.flight.scheduling import REALTIME_PRIORITIES, set_realtime
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
@@ -79,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--body", default=None, metavar="NAME", help="the rigid body to forward (mocap sources)")
     run.add_argument("--frame", default="ned", choices=("ned", "enu"),
                      help="udp-json datagrams' frames: ned (NED / FRD body, default) or enu (z-up / FLU body)")
+    run.add_argument("--realtime", type=number(*REALTIME_PRIORITIES, int), default=None, metavar="PRIORITY",
+                     help="run at SCHED_FIFO PRIORITY (1-98; root or CAP_SYS_NICE), so that no other process on "
+                          "the computer delays the poses (default: normal priority)")
     run.add_argument("--quiet", action="store_true")
     return p
 
@@ -165,6 +169,11 @@ def _run_source(args, cfg, held: list) -> int:
         import_motioncapture,
     )
 
+    if args.realtime is not None:                  # before the link and the source start their threads
+        refused = set_realtime(args.realtime)
+        if refused is not None:
+            print(f"mocap-bridge: warning: --realtime {args.realtime} refused, {refused}; running at normal "
+                  "priority", file=sys.stderr)
     spec = args.source
     mocap = None
     if spec.kind != JSON_KIND:
