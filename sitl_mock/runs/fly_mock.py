@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -246,11 +247,7 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
         if during is not None and mock is not None:
             during(comp, {"onboard": companion_port, "mock_gcs": ports["gcs"], "mock_onboard": ports["onboard"],
                           "mock_log": Path(mock_log.name), "mock": mock, "zenoh": ports.get("zenoh")})
-        try:
-            out, err = comp.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            comp.kill()
-            out, err = comp.communicate()
+        out, err = _rest_of_output(comp, timeout)
     finally:
         wall = time.monotonic() - t0
         if comp is not None and comp.poll() is None:
@@ -263,6 +260,29 @@ def fly(mission: str = "paper_takeoff_hover_land", mock_args: list[str] | tuple 
     mock_output = Path(mock_log.name).read_text(errors="replace")
     Path(mock_log.name).unlink(missing_ok=True)
     return Flight(comp.returncode, "".join(head) + out, err, mock_output, logs[-1] if logs else None, wall)
+
+
+def _rest_of_output(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
+    """What ``proc`` writes to its stdout and stderr until it exits (killed after ``timeout`` s), read through
+    the same file objects as any head already read: communicate() reads the raw pipes and would drop what the
+    head's reads left in their buffers."""
+    rest = {}
+
+    def read(name, stream):
+        rest[name] = stream.read()
+
+    readers = [threading.Thread(target=read, args=item, daemon=True)
+               for item in (("out", proc.stdout), ("err", proc.stderr))]
+    for reader in readers:
+        reader.start()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    for reader in readers:
+        reader.join(10.0)
+    return rest.get("out", ""), rest.get("err", "")
 
 
 def check_inputs(mission: str | None = None, config: str | None = None, vehicle: str | None = None) -> None:
