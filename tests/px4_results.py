@@ -6,6 +6,9 @@ import math
 
 import numpy as np
 
+from companion.flight.flightlog import CONTROL_INDEX, read_control
+from companion.flight.sequence import Phase
+from companion.flight.settings import CompanionConfig
 from tools.flight_metrics import FlightLog, flight_figures, ground_level, read_tlog, settled_window
 
 TOUCHDOWN_MAX = 0.5          # m/s by truth, the goal
@@ -28,6 +31,22 @@ def assert_on_the_ground(height, velocity):
     """At rest, no higher than the take-off ground (by truth). SIH's ground stops a vehicle only while the
     net force points down, so a landing vehicle still braking may come to rest a little below it."""
     assert np.all(height < 0.1) and np.all(np.linalg.norm(velocity, axis=1) < 0.05), (height, velocity)
+
+
+def landing_m_hat(flight) -> tuple[float, float, np.ndarray]:
+    """(m_hat at the start of the descent, at the start of the crawl, m_hat of every landing record from the
+    crawl's start on) of one flight's control records. The ground is the height the vehicle took off from
+    (the sequence's anchor: the estimate when PX4 armed, the first record of the take-off)."""
+    _, rows = read_control(flight.log_path)
+    phase = rows[:, CONTROL_INDEX["phase"]].ravel()
+    m_hat = rows[:, CONTROL_INDEX["m_hat"]].ravel()
+    ref_z = rows[:, CONTROL_INDEX["pos_d"]][:, 2]
+    ground_z = float(rows[np.flatnonzero(phase == Phase.TAKEOFF.code)[0], CONTROL_INDEX["pos"]][2])
+    landing = np.flatnonzero((phase == Phase.LANDING.code) & np.isfinite(m_hat))
+    assert landing.size, "no controller step in the landing"
+    crawl = landing[ref_z[landing] >= ground_z - CompanionConfig().flight.land_crawl_height + 0.05]
+    assert crawl.size, "the landing never crawled"
+    return float(m_hat[landing[0]]), float(m_hat[crawl[0]]), m_hat[crawl]
 
 
 class Result:

@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from px4_results import landing_m_hat
 
-from companion.flight.flightlog import CONTROL_INDEX, read_control
-from companion.flight.sequence import Phase
-from companion.flight.settings import CompanionConfig
 from tools import px4_sitl
 from tools.px4_flight import FlightSpec, fly_many
 
@@ -35,22 +33,6 @@ def flights(tmp_path_factory):
     root = tmp_path_factory.mktemp("px4_landing_estimates")
     return {f.spec.mission: f for f in fly_many([FlightSpec(name, speed=SPEED) for name in MISSIONS], concurrency=2,
                                                  log_root=root)}
-
-
-def landing_m_hat(flight) -> tuple[float, float, np.ndarray]:
-    """(m_hat at the start of the descent, at the start of the crawl, m_hat of every landing record from the
-    crawl's start on) of one flight's control records. The ground is the height the vehicle took off from
-    (the sequence's anchor: the estimate when PX4 armed, the first record of the take-off)."""
-    _, rows = read_control(flight.log_path)
-    phase = rows[:, CONTROL_INDEX["phase"]].ravel()
-    m_hat = rows[:, CONTROL_INDEX["m_hat"]].ravel()
-    ref_z = rows[:, CONTROL_INDEX["pos_d"]][:, 2]
-    ground_z = float(rows[np.flatnonzero(phase == Phase.TAKEOFF.code)[0], CONTROL_INDEX["pos"]][2])
-    landing = np.flatnonzero((phase == Phase.LANDING.code) & np.isfinite(m_hat))
-    assert landing.size, "no controller step in the landing"
-    crawl = landing[ref_z[landing] >= ground_z - CompanionConfig().flight.land_crawl_height + 0.05]
-    assert crawl.size, "the landing never crawled"
-    return float(m_hat[landing[0]]), float(m_hat[crawl[0]]), m_hat[crawl]
 
 
 @pytest.mark.parametrize("name", MISSIONS)

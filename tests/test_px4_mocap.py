@@ -19,11 +19,16 @@ What is asserted and why:
   the setup or the controller (a limit cycle or a lost estimate gives 20-60 cm).
   The goal "<= 0.2x PX4's own position control" is not asserted: in this setup PX4's position
   control holds 7.3-7.6 cm in hover, a fifth of which is below the estimate's own error.
+- m_hat at the end of the landing within LANDING_BOUND (3 %) of its value at the start of the descent: the
+  adaptation stops where the ground may carry the vehicle, and on a mocap-grade estimate the free descent
+  before it moves m_hat little (on EKF2's GPS-grade estimate the descent alone moves it by up to 5.5 %,
+  tests/test_px4_landing_estimates.py; the law left running on the ground loses 30-40 %).
 """
 
 import math
 
 import pytest
+from px4_results import landing_m_hat
 
 from tools import px4_sitl
 from tools.flight_metrics import flight_figures, read_tlog
@@ -37,6 +42,7 @@ GOAL_HOVER_M = 0.05         # the goal: "truth-vs-reference RMS <= 5 cm hovering
 HOVER_BOUND_M = 0.10        # one flight's hover RMS scatters 5-8 cm between flights (SIH's IMU noise, load);
                             # a limit cycle or a lost estimate gives 20-60 cm
 FLYING = ("takeoff", "mission", "landing")
+LANDING_BOUND = 0.03        # the goal: m_hat at the landing's end within 3 % of the descent's start
 SPEED = 2.0                 # PX4's speed factor (px4-sitl -s); the poses go out at 100 Hz of PX4's clock
 
 
@@ -76,3 +82,11 @@ def test_hover_by_truth(mocap_flight):
     reach only sometimes (docs/results.md has the figures); this bound catches what breaks the setup."""
     _, figures = mocap_flight
     assert figures["mission"]["truth_vs_ref"] <= HOVER_BOUND_M, figures["mission"]["truth_vs_ref"]
+
+
+def test_landing_keeps_m_hat(mocap_flight):
+    """The issue's landing goal on real PX4: m_hat within LANDING_BOUND of the descent's start at the end."""
+    flight, _ = mocap_flight
+    assert flight.returncode == 0, flight.error + flight.stdout[-2000:]
+    start, crawl_start, on_crawl = landing_m_hat(flight)
+    assert abs(on_crawl[-1] / start - 1.0) < LANDING_BOUND, (start, crawl_start, on_crawl[-1])
