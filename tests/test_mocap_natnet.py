@@ -48,7 +48,6 @@ LOST_AFTER_S = 0.2
 UNTRACKED = (3.0, 4.0)            # s of the play during which the body is not tracked
 PLAY_S = 5.5
 POLL_S = 0.02                     # the bridge's main loop polls the lost-body check this often
-STAMP_S = 1e-3          # a send's stamp can follow its receipt (see the resume test)
 SCHED_S = 0.15                    # loopback and scheduling (two cores, shared) between a send and its receipt
 ATT_BOUND = 4 * 2.0 ** -23        # two float32 roundings of a unit quaternion (|dq| <= 2^-24 each), angle <= 2|dq|
 ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])   # the test's own oracle
@@ -244,7 +243,8 @@ class Autopilot:
 
 @pytest.fixture(scope="module")
 def natnet_run(tmp_path_factory):
-    """(trajectory, wall times of each frame sent, ODOMETRY received, the bridge's stdout lines with times, exit)."""
+    """(trajectory, monotonic times just before and just after each frame's send, ODOMETRY received, the bridge's
+    stdout lines with times, exit)."""
     if MISSING is not None:
         pytest.skip(MISSING)
     from tools.natnet_server import NatNetServer, circle_trajectory
@@ -258,7 +258,7 @@ def natnet_run(tmp_path_factory):
         "attitude_noise_deg = 0.5", "attitude_noise_deg = 0.0").replace("lost_after_s = 0.2", f"lost_after_s = "
                                                                         f"{LOST_AFTER_S}"))
     autopilot = Autopilot()
-    sent: dict[int, float] = {}
+    sent: dict[int, tuple[float, float]] = {}
     lines: list[tuple[float, str]] = []
     with NatNetServer({"other": 7, "drone": 3}, command_port=0, data_port=0) as server:
         proc = subprocess.Popen([sys.executable, "-m", "companion.mocap.cli", "run", "--connect",
@@ -281,7 +281,7 @@ def natnet_run(tmp_path_factory):
                 time.sleep(0.02)
             from tools.natnet_server import Trajectory
             played = Trajectory.load(tmp / "circle.csv")
-            server.play(played, "drone", on_frame=lambda i, t: sent.setdefault(i, t)).join(PLAY_S + 30.0)
+            server.play(played, "drone", on_frame=lambda i, *stamps: sent.setdefault(i, stamps)).join(PLAY_S + 30.0)
             time.sleep(0.3)
         finally:
             proc.send_signal(signal.SIGINT)
@@ -335,27 +335,27 @@ def test_an_untracked_body_stops_the_stream_is_reported_and_resumes(natnet_run):
     traj, sent, odometry, lines, code, _, _ = natnet_run
     first_untracked = int(np.argmax(~traj.tracked))
     first_back = first_untracked + int(np.argmax(traj.tracked[first_untracked:]))
-    t_lost, t_back = sent[first_untracked], sent[first_back]
+    # A frame's send began at its first stamp and had returned by its second; a receipt lies after the first.
+    t_lost, t_back = sent[first_untracked][1], sent[first_back]
     period = 1.0 / FRAME_HZ
     # While the body is untracked nothing new goes out: an ODOMETRY received in that time is a tracked frame, one
-    # sent before (held up by the shared machine's scheduling) or the first one back (forwarded and received
-    # before the server's thread stamped its send), never an untracked pose, repeated or made up.
+    # sent before (held up by the shared machine's scheduling) or the first one back, never an untracked pose,
+    # repeated or made up.
     ned = np.array([ENU_TO_NED @ p for p in traj.position])
     during = [int(np.argmin(np.linalg.norm(ned - np.array([m.x, m.y, m.z]), axis=1)))
-              for t, m in odometry if t_lost + SCHED_S < t < t_back]
+              for t, m in odometry if t_lost + SCHED_S < t < t_back[0]]
     assert all(i < first_untracked or i >= first_back for i in during), (
         "ODOMETRY went on while the body was untracked", during, (first_untracked, first_back))
     # The first tracked frame is reported ("tracked: forwarding"), and so is the end of the stream after the play.
-    play = (sent[0], max(sent.values()))
+    play = (sent[0][0], max(after for _, after in sent.values()))
     assert any("tracked: forwarding" in line for _, line in lines), [line for _, line in lines]
     lost = [t for t, line in lines if "not tracked for" in line and t < play[1]]
     back = [t for t, line in lines if "tracked again after" in line and t < play[1]]
     assert len(lost) == 1 and len(back) == 1, [(round(t - t_lost, 3), line[:60]) for t, line in lines]
     assert any("not tracked for" in line for t, line in lines if t > play[1]), "the end of the stream went unreported"
-    # The last tracked frame left at t_lost - period; the gap reaches lost_after_s then, and the bridge sees it
-    # at its next frame or poll.
-    assert t_lost - period + LOST_AFTER_S - 1e-3 <= lost[0] <= t_lost + LOST_AFTER_S + period + POLL_S + SCHED_S
-    # The server stamps a frame after its sendto returns, and a loopback send can run the receiver first.
-    assert t_back - STAMP_S <= back[0] <= t_back + SCHED_S
-    resumed = [t for t, _ in odometry if t >= t_back]
-    assert resumed and resumed[0] <= t_back + SCHED_S
+    # The gap since the last tracked frame's receipt reaches lost_after_s, and the bridge sees it at its next frame
+    # or poll.
+    assert sent[first_untracked - 1][0] + LOST_AFTER_S <= lost[0] <= t_lost + LOST_AFTER_S + period + POLL_S + SCHED_S
+    assert t_back[0] <= back[0] <= t_back[1] + SCHED_S
+    resumed = [t for t, _ in odometry if t >= t_back[0]]
+    assert resumed and resumed[0] <= t_back[1] + SCHED_S

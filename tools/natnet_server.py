@@ -246,7 +246,8 @@ class NatNetServer:
     def play(self, trajectory: Trajectory, body: str | None = None, rate_hz: float | None = None,
              loop: bool = False, on_frame=None) -> threading.Thread:
         """Stream ``trajectory`` as ``body`` (default: the only one) in real time, in a thread; ``rate_hz``
-        None takes the trajectory's own spacing. ``on_frame(index, wall time)`` is called after each send."""
+        None takes the trajectory's own spacing. ``on_frame(index, before, after)`` is called after each send, with
+        time.monotonic() just before and just after it."""
         body = body or next(iter(self.bodies))
         t = trajectory.time
 
@@ -260,10 +261,11 @@ class NatNetServer:
                         time.sleep(max(min(due - time.monotonic(), 0.005), 0.0))
                     if self._stop.is_set():
                         return
+                    before = time.monotonic()
                     self.send(frame, {body: (trajectory.position[i], trajectory.q[i], bool(trajectory.tracked[i]))},
-                              time.monotonic() - start)
+                              before - start)
                     if on_frame is not None:
-                        on_frame(i, time.monotonic())
+                        on_frame(i, before, time.monotonic())
                     frame += 1
                 if not loop:
                     return
