@@ -16,8 +16,8 @@ Prints, as the median and the range over ``--repeat`` runs, in serial and in pip
 it then fly ``--px4 2026-05`` too, so that the key is the only difference), and at the end the
 real-time factors and latencies side by side, and the microseconds to sign a setpoint and check a
 signed telemetry frame in-process.
-The load average before the runs is printed too (and after them): on a shared machine the wall figures
-scale with it.
+The load average and the time of a pure-Python reference loop (10^7 additions) before the runs are printed
+too (and after them): on a shared machine the wall and CPU figures scale with them.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import re
 import resource
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -106,7 +107,17 @@ def signing_cost(n: int = 20000) -> dict[str, float]:
 
 
 def loadavg() -> str:
-    return f"{' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores"
+    return (f"{' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores; reference loop "
+            f"{reference_loop_s():.2f} s")
+
+
+def reference_loop_s(n: int = 10_000_000) -> float:
+    """Seconds this interpreter takes for ``n`` additions in a loop: the machine's speed at the moment."""
+    t0 = time.perf_counter()
+    total = 0
+    for i in range(n):
+        total += i
+    return time.perf_counter() - t0
 
 
 def _main(argv) -> int:
