@@ -1,14 +1,18 @@
-"""The real-PX4 harness: a machine-wide budget of PX4 load (``tools.px4_sitl.LoadSlots``), and a spec flown
+"""The real-PX4 harness: a machine-wide budget of PX4 load (``tools.px4_sitl.LoadSlots``), a spec flown
 once more only when PX4 SITL's own simulated sensors stopped in flight (``tools.px4_flight.simulator_fault``),
-never for what the companion did."""
+never for what the companion did, and the Zenoh router process of the link-cut flights."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import threading
 import time
 
 import pytest
 
+from sitl_mock.runs.fly_mock import free_port
 from tools import px4_sitl
 from tools.px4_flight import FlightSpec, Px4Flight, simulator_fault
 
@@ -60,3 +64,31 @@ def test_px4_instances_wait_for_their_share_of_the_load_budget(tmp_path, monkeyp
             px4_sitl.LoadSlots(3.0, timeout=0.3)
         finally:
             held.release()
+
+
+def test_the_router_process_routes_at_its_priority_and_a_kill_cuts_its_links():
+    from companion.zenoh.session import Bus
+    locator = f"tcp/127.0.0.1:{free_port()}"
+    router = px4_sitl.start_zenoh_router(locator)
+    try:
+        if px4_sitl.realtime_permitted():
+            assert os.sched_getscheduler(router.pid) == os.SCHED_FIFO
+        got = threading.Event()
+        with Bus("client", locator) as listener, Bus("client", locator) as talker:
+            listener.subscribe("harness/probe", lambda payload: got.set())
+            send = talker.publisher("harness/probe")
+            deadline = time.monotonic() + 10.0
+            while not got.is_set() and time.monotonic() < deadline:
+                send(b"x")
+                got.wait(0.1)
+        assert got.is_set(), "a sample did not pass the router"
+    finally:
+        router.kill()
+        router.wait(10.0)
+    assert router.returncode is not None
+
+
+def test_the_router_refuses_a_bad_locator_in_one_line():
+    done = subprocess.run([sys.executable, "-m", "tools.zenoh_router", "tcp/127.0.0.1:x"], capture_output=True,
+                          text=True, cwd=px4_sitl.REPO, timeout=60)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr

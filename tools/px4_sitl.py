@@ -667,6 +667,33 @@ def start_px4_zenoh(instance: int | None = None, port: int | None = None,
     return px4
 
 
+def start_zenoh_router(locator: str, timeout: float = 30.0) -> subprocess.Popen:
+    """``python -m tools.zenoh_router LOCATOR`` at COMPANION_PRIORITY where permitted, once it listens (the
+    setpoints of a flight through it pass its threads); RuntimeError with its output if it does not."""
+    import sys
+
+    from tools.zenoh_router import READY
+    realtime = ("--realtime", str(COMPANION_PRIORITY)) if realtime_permitted() else ()
+    proc = subprocess.Popen([sys.executable, "-m", "tools.zenoh_router", locator, *realtime], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    ready = threading.Event()
+    said: list[str] = []
+
+    def read():
+        for line in proc.stdout:
+            said.append(line.strip())
+            if line.startswith(READY):
+                ready.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    if not ready.wait(timeout):
+        proc.kill()
+        proc.wait()
+        raise RuntimeError(f"the Zenoh router on {locator} did not listen within {timeout:g} s: {' '.join(said)}")
+    return proc
+
+
 class ZenohSetup(Setup):
     """Another setup (default: PX4 SIH as it boots, GPS-grade EKF2) with PX4's Zenoh bridge on (``enable_zenoh``
     after the base setup's ``prepare``): the companion flies through the bridge and reads PX4's actuator
@@ -679,9 +706,9 @@ class ZenohSetup(Setup):
                  offboard_loss: float | None = None):
         self.base = base if base is not None else GpsSetup()
         self.port, self.publishers = port, tuple(publishers)
-        self.router = router            # a router of the setup's own that PX4 and the companion join
+        self.router = router            # a router process of the setup's own that PX4 and the companion join
         self.offboard_loss = offboard_loss
-        self.bus = None
+        self.router_process: subprocess.Popen | None = None
         self.name = "zenoh" if self.base.name == "gps" else f"zenoh_{self.base.name}"
         self.truth_rate_hz = self.base.truth_rate_hz
         self.companion_config = self.base.companion_config
@@ -696,13 +723,13 @@ class ZenohSetup(Setup):
     def start(self, px4: Px4Sitl, truth: TruthRecorder) -> None:
         self.base.start(px4, truth)
         if self.router:
-            from companion.zenoh.session import Bus
-            self.bus = Bus("router", f"tcp/127.0.0.1:{self.port}")
+            self.router_process = start_zenoh_router(f"tcp/127.0.0.1:{self.port}")
 
     def cut_link(self) -> None:
-        """Close the setup's router: PX4 and the companion lose each other at once."""
-        if self.bus is not None:
-            self.bus.close()
+        """Kill the setup's router: PX4 and the companion lose each other at once."""
+        if self.router_process is not None and self.router_process.poll() is None:
+            self.router_process.kill()
+            self.router_process.wait()
 
     def stop(self) -> None:
         self.cut_link()
