@@ -254,6 +254,26 @@ def test_arming_refused_gives_up():
     assert sim.seq.reason == "arming not confirmed" and not sim.seq.streaming
 
 
+def test_a_refused_disarm_after_the_touch_down_hands_over_to_px4_land():
+    """PX4 refuses the disarm (its land detector disagrees): after disarm_timeout PX4 Land takes the landed vehicle,
+    which PX4 then disarms; never OFFBOARD left without setpoints, whose failsafe on current PX4 is Return."""
+    sim = Sim()
+    refusing = True
+    sim.apply = lambda name: None if name == "disarm" and refusing else Sim.apply(sim, name)
+    sim.run_until(Phase.DISARMING)
+    t_refused = sim.t
+    while sim.seq.phase == "disarming":
+        sim.step()
+    assert sim.t - t_refused >= sim.cfg.flight.disarm_timeout
+    assert sim.seq.phase == "aborting" and not sim.seq.streaming
+    assert [a.value for a in sim.actions if a.kind is ActionKind.COMMAND][-1] == "land"
+    assert sim.status.mode == "AUTO.LAND" and sim.seq.exit_code is None
+    refusing = False
+    Sim.apply(sim, "disarm")                        # PX4's land detector agrees, and Land disarms the vehicle
+    assert sim.seq.exit_code == 1 and sim.events()[-1] == "disarmed"
+    assert "did not disarm" in sim.seq.reason
+
+
 def test_tilt_beyond_limit_hands_over_to_px4_land():
     sim = Sim()
     sim.run_until(Phase.MISSION)

@@ -674,8 +674,10 @@ class FlightSequence:
                 self._command(Command.ARM, now, actions, first=False)
         elif self.phase == Phase.DISARMING:
             if max(now - self._first_command_wall, self.t_last - self._first_command_t) > fl.disarm_timeout:
-                actions.append(Action(ActionKind.WARN, "PX4 did not disarm; it will disarm itself on the ground"))
-                return self._finish(1, "disarm not confirmed", actions)
+                # Left in OFFBOARD without setpoints PX4 would take its offboard-loss failsafe, Return on current
+                # PX4, and climb; its Land mode disarms the vehicle once its land detector agrees.
+                return self._abort_to_px4(Mode.LAND, f"PX4 did not disarm within {fl.disarm_timeout:g} s of the "
+                                          "touch-down", now, actions, wait_disarm=True)
             self._command(Command.DISARM, now, actions, first=False)
         elif self.phase == Phase.ABORTING:
             if now > self._abort_deadline:
