@@ -32,7 +32,7 @@ from px4_results import landing_m_hat
 
 from tools import px4_sitl
 from tools.flight_metrics import flight_figures, read_tlog
-from tools.px4_flight import FlightSpec, fly_px4
+from tools.px4_flight import FlightSpec, fly_clean
 from tools.px4_mocap import MocapSetup
 
 pytestmark = pytest.mark.skipif(px4_sitl.px4_sitl_script() is None, reason=px4_sitl.missing_reason())
@@ -50,8 +50,8 @@ SPEED = 2.0                 # PX4's speed factor (px4-sitl -s); the poses go out
 def mocap_flight(px4_build, tmp_path_factory):
     """(the flight, its figures per flying phase) of the MSMC in the indoor setup on a fresh PX4 of each build
     (tests/conftest.py's ``px4_build``; 2026-05 takes the GNSS delay as SENS_GPS0_DELAY)."""
-    flight = fly_px4(FlightSpec("paper_takeoff_hover_land", "msmc", setup="mocap", build=px4_build, speed=SPEED),
-                     tmp_path_factory.mktemp(f"mocap_flight_{px4_build}"), setup=MocapSetup())
+    flight = fly_clean(FlightSpec("paper_takeoff_hover_land", "msmc", setup="mocap", build=px4_build, speed=SPEED),
+                       tmp_path_factory.mktemp(f"mocap_flight_{px4_build}"), setup_factory=MocapSetup)
     figures = {}
     if flight.log_path is not None and flight.truth is not None:
         log = read_tlog(flight.log_path)

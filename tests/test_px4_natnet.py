@@ -30,7 +30,7 @@ from companion.mavlink.params import ParamClient
 from companion.mocap.bridge import Frames, Pose, ekf2_parameters, reported_std
 from tools import px4_mocap, px4_sitl
 from tools.flight_metrics import flight_figures, read_tlog
-from tools.px4_flight import FlightSpec, fly_px4
+from tools.px4_flight import FlightSpec, fly_clean
 from tools.px4_mocap import MocapSession, MocapSetup
 from tools.px4_sitl import geodetic_to_ned
 
@@ -129,6 +129,9 @@ class NatNetSetup(MocapSetup):
             time.sleep(0.05)
         session.wait_ekf(30.0)
 
+    def pids(self) -> tuple[int, ...]:
+        return (self.proc.pid,) if self.proc is not None else ()
+
     def stop(self) -> None:
         session = self.session
         if session is not None:
@@ -158,8 +161,8 @@ class NatNetSetup(MocapSetup):
 @pytest.fixture(scope="module")
 def natnet_flight(tmp_path_factory):
     """(the flight, its figures per flying phase) of the MSMC on PX4 fed through the NatNet stream."""
-    flight = fly_px4(FlightSpec("paper_takeoff_hover_land", "msmc", setup="natnet", speed=SPEED),
-                     tmp_path_factory.mktemp("natnet_flight"), setup=NatNetSetup())
+    flight = fly_clean(FlightSpec("paper_takeoff_hover_land", "msmc", setup="natnet", speed=SPEED),
+                       tmp_path_factory.mktemp("natnet_flight"), setup_factory=NatNetSetup)
     figures = {}
     if flight.log_path is not None and flight.truth is not None:
         log = read_tlog(flight.log_path)

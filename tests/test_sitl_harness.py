@@ -1,9 +1,12 @@
 """The real-PX4 harness: a machine-wide budget of PX4 load (``tools.px4_sitl.LoadSlots``), a spec flown
-once more only when PX4 SITL's own simulated sensors stopped in flight (``tools.px4_flight.simulator_fault``),
-never for what the companion did, and the Zenoh router process of the link-cut flights."""
+once more only when PX4 SITL's own simulated sensors stopped in flight (``tools.px4_flight.simulator_fault``)
+or the machine kept the companion from the CPU in flight (``tools.sched_guard``), never for what the companion
+did, and the Zenoh router process of the link-cut flights."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -13,8 +16,8 @@ import time
 import pytest
 
 from sitl_mock.runs.fly_mock import free_port
-from tools import px4_sitl
-from tools.px4_flight import FlightSpec, Px4Flight, simulator_fault
+from tools import px4_sitl, sched_guard
+from tools.px4_flight import FlightSpec, Px4Flight, _starvations, environment_fault, simulator_fault
 
 BOOT = "INFO  [commander] Ready for takeoff!\nINFO  [mavlink] partner IP: 127.0.0.1\n"
 ARMED = "INFO  [commander] Armed by external command\nINFO  [commander] Takeoff detected\n"
@@ -34,6 +37,24 @@ def test_anything_else_is_the_flights_own_outcome():
     assert simulator_fault(flight(BOOT + BARO)) is None                   # never armed
     assert simulator_fault(flight(BOOT + ARMED + "WARN  [failsafe] Failsafe activated\n"
                                   "INFO  [navigator] RTL: land at destination\n")) is None
+
+
+def test_a_companion_starved_in_flight_is_the_machines(tmp_path, monkeypatch):
+    monkeypatch.setattr(sched_guard, "EVENTS", tmp_path / "events.jsonl")
+    waits = [sched_guard.Starvation(t, pid, pid, "python", 0.4, 0.5, 0.01)
+             for t, pid in ((99.0, 7), (101.0, 7), (102.0, 8), (106.0, 7))]
+    (tmp_path / "events.jsonl").write_text("".join(json.dumps(dataclasses.asdict(w)) + "\n" for w in waits))
+    f = flight(BOOT + ARMED)
+    f.lines = [(100.0, "phase: streaming\n")]
+    f.exit_time = 105.0
+    assert _starvations(f, [7]) == [str(waits[1])]          # before streaming, after the exit, other processes: no
+    assert _starvations(f, [7, 8]) == [str(waits[1]), str(waits[2])]
+    f.action_time = 101.5                                   # the spec's action ends the window
+    assert _starvations(f, [8]) == []
+    f.starved = _starvations(f, [7])
+    assert environment_fault(f) == f"the first flight's companion was starved: {waits[1]}"
+    assert environment_fault(flight(BOOT + ARMED)) is None
+    assert environment_fault(flight(BOOT + ARMED + BARO)).endswith(BARO.strip())
 
 
 def test_px4_instances_wait_for_their_share_of_the_load_budget(tmp_path, monkeypatch):

@@ -30,6 +30,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +39,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 
+from tools import sched_guard  # noqa: E402
 from tools.px4_mocap import MocapSetup  # noqa: E402
 from tools.px4_sitl import (  # noqa: E402
     TORQUE_OFFBOARD_LOSS_S,
@@ -57,6 +59,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 ACTIONS = ("sigint", "sigkill", "gcs_posctl", "cut_link")
 POSCTL_MAIN_MODE = 3
+KILL_WAIT_S = 30.0        # for a companion to go after SIGKILL (a starved process only dies once it runs)
 MSG_HEARTBEAT = 0
 
 
@@ -238,6 +241,8 @@ class Px4Flight:
     setup_report: dict = field(default_factory=dict)
     error: str = ""
     reflown: str = ""                    # why this is a second flight of its spec (``simulator_fault``)
+    px4_demotions: list[str] = field(default_factory=list)   # PX4 threads the guard moved (tools.sched_guard)
+    starved: list[str] = field(default_factory=list)   # the companion's waits for a CPU in flight (tools.sched_guard)
 
     def line_time(self, needle: str) -> float | None:
         """Wall time of the first stdout line containing ``needle``."""
@@ -282,9 +287,10 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
         except subprocess.TimeoutExpired:
             flight.error = f"companion did not finish within {spec.timeout:g} s"
             proc.kill()
-            proc.wait()
+            proc.wait(KILL_WAIT_S)
         flight.exit_time = time.time()
         reader.join(5.0)
+        flight.starved = _starvations(flight, [proc.pid, *setup.pids()])
         flight.returncode = proc.returncode
         flight.stderr = proc.stderr.read() if proc.stderr else ""
         time.sleep(spec.tail / spec.speed)
@@ -293,7 +299,10 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
     finally:
         if proc is not None and proc.poll() is None:
             proc.kill()
-            proc.wait()
+            try:
+                proc.wait(KILL_WAIT_S)
+            except subprocess.TimeoutExpired:
+                flight.error = flight.error or f"companion still running {KILL_WAIT_S:g} s after SIGKILL"
         if gcs is not None:
             gcs.close()
             flight.gcs_heartbeats = list(gcs.heartbeats)
@@ -305,6 +314,7 @@ def fly_px4(spec: FlightSpec, log_dir: Path | None = None, keep_px4_workdir: boo
         if px4 is not None:
             px4.stop()
             flight.px4_log = px4.log_text
+            flight.px4_demotions = [str(d) for d in px4.demotions]
             if not keep_px4_workdir:
                 shutil.rmtree(px4.workdir, ignore_errors=True)
     flight.stdout = "".join(line for _, line in flight.lines)
@@ -332,7 +342,8 @@ def load_flight(log_dir: str | Path) -> Px4Flight:
     flight = Px4Flight(spec, meta["returncode"], "".join(t for _, t in lines), "",
                        log_dir / meta["log"] if meta["log"] else None, truth, (log_dir / "px4.log").read_text(),
                        meta["instance"], meta["wall_time"], lines, meta["action_time"], meta["exit_time"],
-                       error=meta["error"], reflown=meta.get("reflown", ""))
+                       error=meta["error"], reflown=meta.get("reflown", ""),
+                       px4_demotions=meta.get("px4_demotions", []), starved=meta.get("starved", []))
     return flight
 
 
@@ -347,7 +358,7 @@ def _save(flight: Px4Flight, log_dir: Path) -> None:
         "returncode": flight.returncode, "error": flight.error, "instance": flight.instance,
         "action_time": flight.action_time, "exit_time": flight.exit_time, "wall_time": flight.wall_time,
         "setup_report": flight.setup_report, "log": flight.log_path.name if flight.log_path else None,
-        "reflown": flight.reflown}, indent=1))
+        "reflown": flight.reflown, "px4_demotions": flight.px4_demotions, "starved": flight.starved}, indent=1))
     if flight.truth is not None:
         tr = flight.truth
         np.savez(log_dir / "truth.npz", time=tr.time, position=tr.position, velocity=tr.velocity, q=tr.q,
@@ -408,12 +419,47 @@ def simulator_fault(flight: Px4Flight) -> str | None:
                 None)
 
 
+def _starvations(flight: Px4Flight, pids: list[int]) -> list[str]:
+    """The guard's records of ``pids`` waiting for a CPU from the companion's streaming to its end (or the
+    spec's action, whose own consequences are the test's)."""
+    start = flight.line_time("phase: streaming")
+    if start is None:
+        return []
+    end = flight.action_time or flight.exit_time or time.time()
+    return [str(e) for pid in pids for e in sched_guard.events(pid, since=start, until=end,
+                                                                  kind=sched_guard.Starvation)]
+
+
+def environment_fault(flight: Px4Flight) -> str | None:
+    """Why a flight tells nothing of the companion, or None: PX4 SITL's sensors stopped
+    (``simulator_fault``), or the machine kept the companion from the CPU in flight (``Px4Flight.starved``)."""
+    fault = simulator_fault(flight)
+    if fault is not None:
+        return f"PX4 SITL's first flight: {fault}"
+    if flight.starved:
+        return f"the first flight's companion was starved: {flight.starved[0]}"
+    return None
+
+
+def fly_clean(spec: FlightSpec, log_dir: Path, setup_factory: Callable[[], Setup] | None = None) -> Px4Flight:
+    """``fly_px4`` (with a new ``setup_factory()`` each time, if given), and once more after an
+    ``environment_fault`` (the first flight's directory stays, with ``_fault`` appended); the second flight
+    carries the fault in ``reflown``."""
+    flight = fly_px4(spec, log_dir, setup=setup_factory() if setup_factory else None)
+    fault = environment_fault(flight)
+    if fault is None:
+        return flight
+    log_dir.rename(log_dir.with_name(log_dir.name + "_fault"))
+    flight = fly_px4(spec, log_dir, setup=setup_factory() if setup_factory else None)
+    flight.reflown = fault
+    _save(flight, log_dir)
+    return flight
+
+
 def fly_many(specs: list[FlightSpec], concurrency: int = 6, stagger: float = 1.0,
              log_root: Path | None = None) -> list[Px4Flight]:
-    """Fly every spec, ``concurrency`` at a time (PX4 runs in real time), starts ``stagger`` s apart.
-
-    A flight whose PX4 shows a ``simulator_fault`` is flown once more (its first directory stays, with
-    ``_fault`` appended); the second flight carries the fault's line in ``reflown``."""
+    """Fly every spec (``fly_clean``), ``concurrency`` at a time (PX4 runs in real time), starts ``stagger``
+    s apart."""
     log_root = Path(log_root or tempfile.mkdtemp(prefix="px4_flights_"))
     lock = threading.Lock()
     next_start = [time.monotonic()]
@@ -425,16 +471,7 @@ def fly_many(specs: list[FlightSpec], concurrency: int = 6, stagger: float = 1.0
             next_start[0] = max(next_start[0], time.monotonic()) + stagger
         if wait > 0:
             time.sleep(wait)
-        log_dir = log_root / f"{i:02d}_{spec.label.replace('/', '_')}"
-        flight = fly_px4(spec, log_dir)
-        fault = simulator_fault(flight)
-        if fault is None:
-            return flight
-        log_dir.rename(log_dir.with_name(log_dir.name + "_fault"))
-        flight = fly_px4(spec, log_dir)
-        flight.reflown = f"PX4 SITL's first flight: {fault}"
-        _save(flight, log_dir)
-        return flight
+        return fly_clean(spec, log_root / f"{i:02d}_{spec.label.replace('/', '_')}")
 
     with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
         return list(pool.map(run, enumerate(specs)))

@@ -20,9 +20,9 @@ from __future__ import annotations
 import fcntl
 import math
 import os
+import signal
 import socket
 import subprocess
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -39,11 +39,12 @@ from companion.flight.scheduling import set_realtime
 from companion.mavlink import codec
 from companion.mavlink.px4 import Mode
 from companion.mocap.bridge import RENAMED
+from tools import sched_guard
+from tools.sched_guard import LOCK_DIR
 
 REPO = Path(__file__).resolve().parent.parent
 ENV_VAR = "PX4_SITL"
 DEFAULT_SCRIPT = REPO.parent / "shared" / "px4-sitl" / "px4-sitl"
-LOCK_DIR = Path(tempfile.gettempdir()) / "px4-sitl-instances"
 WGS84_A = 6378137.0
 WGS84_E2 = 6.69437999014e-3
 
@@ -149,7 +150,7 @@ def _ports_free(instance: int) -> bool:
 
 
 LOAD_BUDGET_ENV = "PX4_SITL_LOAD_BUDGET"
-LOAD_BUDGET = 10         # units of load of all PX4 instances at once on this machine: one unit is a PX4 at -s 1
+LOAD_BUDGET = 7          # units of load of all PX4 instances at once on this machine: one unit is a PX4 at -s 1
 
 
 class LoadSlots:
@@ -249,6 +250,8 @@ class Px4Sitl:
     build: str | None = None
     zenoh_port: int | None = None       # the port of its Zenoh client's locator, once enable_zenoh has set one
     _load: LoadSlots | None = field(default=None, repr=False)
+    demotions: list = field(default_factory=list)   # sched_guard.Demotion of its threads, once it has stopped
+    booted: float = field(default_factory=time.time)   # unix s
 
     @property
     def ports(self) -> dict[str, int]:
@@ -302,9 +305,14 @@ class Px4Sitl:
         """Stop this instance's PX4 if it still runs. A PX4 killed earlier (a test's SIGKILL) may have left
         its pid to another process by now: the machine recycles pids (32768), and on the busy test machine
         a stop by a stale pid once ended another worker's PX4 mid-flight."""
+        if self.pid:
+            self.demotions += sched_guard.events(self.pid, since=self.booted)
         if self.pid and self.running():
-            subprocess.run([str(self.script), "stop", str(self.pid)], check=False,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                subprocess.run([str(self.script), "stop", str(self.pid)], check=False, timeout=30,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            except subprocess.TimeoutExpired:
+                os.kill(self.pid, signal.SIGKILL)
         self.pid = 0
 
     def restart(self, timeout: float = 60.0) -> None:
@@ -317,6 +325,7 @@ class Px4Sitl:
         log = self.workdir / "px4.log"
         if log.exists():
             log.replace(self.workdir / "px4.log.1")
+        self.booted = time.time()
         self.pid = _boot(self.script, self.instance, self.workdir, self.speed, self.model, timeout, self.build)[0]
 
 
@@ -332,6 +341,7 @@ def start_px4(instance: int | None = None, workdir: Path | None = None, speed: f
     if script is None:
         raise RuntimeError(missing_reason())
     slots = LoadSlots(load if load is not None else float(speed or 1.0))
+    sched_guard.ensure_running()
     lock = None
     try:
         if instance is None:
@@ -581,6 +591,10 @@ class Setup:
     def cut_link(self) -> None:
         """Cut the link between PX4 and the companion (the ``cut_link`` action), where the setup can."""
 
+    def pids(self) -> tuple[int, ...]:
+        """The processes of its own that carry the flight's traffic (watched for starvation like the companion)."""
+        return ()
+
 
 class GpsSetup(Setup):
     """PX4 SIH as it boots: EKF2 on simulated IMU, baro, magnetometer and GPS (20-40 cm from truth)."""
@@ -734,6 +748,9 @@ class ZenohSetup(Setup):
     def stop(self) -> None:
         self.cut_link()
         self.base.stop()
+
+    def pids(self) -> tuple[int, ...]:
+        return (self.router_process.pid,) if self.router_process is not None else ()
 
     def connect(self, px4: Px4Sitl) -> str:
         return f"zenoh{'+client' if self.router else ''}:tcp/127.0.0.1:{self.port}"
