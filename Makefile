@@ -25,12 +25,13 @@ demo: setup
 # keeps shared fixtures on one worker). Then the real-PX4 tests (marker px4) on two workers, each module once
 # per PX4 build: PX4 flies in real time (or at its speed factor), within a machine-wide budget of PX4 instances
 # (tools/px4_sitl.LoadSlots). A third worker kept the budget fuller (318 s against 368 s) but its own load made
-# PX4 lose Zenoh setpoints for a second. ruff checks the code first. All run; any failing fails.
+# PX4 lose Zenoh setpoints for a second. ruff checks the code first. All run; any failing fails. Each session
+# has a deadline (several times its usual length): past it, pytest is interrupted and prints what failed.
 test: setup
 	status=0; \
 	$(PY) -m ruff check --quiet . || status=1; \
-	$(PY) -m pytest -q -n 3 --dist loadgroup -m "not px4" || status=1; \
-	$(PY) -m pytest -q -n 2 --dist loadgroup -m px4 || status=1; \
+	timeout -s INT -k 60 1200 $(PY) -m pytest -q -n 3 --dist loadgroup -m "not px4" || status=1; \
+	timeout -s INT -k 60 1800 $(PY) -m pytest -q -n 2 --dist loadgroup -m px4 || status=1; \
 	exit $$status
 
 bench: setup
