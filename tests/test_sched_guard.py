@@ -16,7 +16,8 @@ import pytest
 from tools import sched_guard
 from tools.px4_sitl import realtime_permitted
 
-pytestmark = pytest.mark.skipif(not realtime_permitted(50), reason="SCHED_FIFO is not permitted here")
+pytestmark = [pytest.mark.skipif(not realtime_permitted(50), reason="SCHED_FIFO is not permitted here"),
+              pytest.mark.xdist_group("realtime_load")]      # one at a time with tests/test_cpu_load.py
 
 SPINNER = """
 import os, sys, threading, time
