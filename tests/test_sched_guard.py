@@ -94,13 +94,13 @@ def test_a_short_burst_and_a_sleeping_thread_are_left_alone():
 
 def test_a_process_kept_from_its_cpu_by_a_higher_priority_spinner_is_starved():
     cpu = max(os.sched_getaffinity(0))
-    waiter = start(WAITER, cpu, 10, 6.0)
+    waiter = start(WAITER, cpu, 96, 6.0)                              # above PX4's threads and most else
     try:
         assert waiter.stdout.readline() == "ready\n"
         guard = sched_guard.SchedGuard()
         quiet = sample_for(guard, [], [waiter.pid], 1.0)
         assert quiet == []
-        spinner = start(SPINNER, cpu, 20, 1.0)                        # takes the waiter's only CPU for 1 s
+        spinner = start(SPINNER, cpu, 97, 1.0)                        # takes the waiter's only CPU for 1 s
         found = sample_for(guard, [], [waiter.pid], 2.0)
         spinner.wait(5.0)
         starved = [e for e in found if isinstance(e, sched_guard.Starvation)]

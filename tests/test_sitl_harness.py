@@ -1,7 +1,7 @@
 """The real-PX4 harness: a machine-wide budget of PX4 load (``tools.px4_sitl.LoadSlots``), a spec flown
 once more only when PX4 SITL's own simulated sensors stopped in flight (``tools.px4_flight.simulator_fault``)
-or the machine kept the companion from the CPU in flight (``tools.sched_guard``), never for what the companion
-did, and the Zenoh router process of the link-cut flights."""
+or the machine kept the companion from the CPU in flight (``tools.sched_guard``) or PX4's own clock stopped
+(``px4_stall``), never for what the companion did, and the Zenoh router process of the link-cut flights."""
 
 from __future__ import annotations
 
@@ -14,10 +14,11 @@ import threading
 import time
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_mock.runs.fly_mock import free_port
 from tools import px4_sitl, sched_guard
-from tools.px4_flight import FlightSpec, Px4Flight, _starvations, environment_fault, simulator_fault
+from tools.px4_flight import FlightSpec, Px4Flight, _starvations, environment_fault, px4_stall, simulator_fault
 
 BOOT = "INFO  [commander] Ready for takeoff!\nINFO  [mavlink] partner IP: 127.0.0.1\n"
 ARMED = "INFO  [commander] Armed by external command\nINFO  [commander] Takeoff detected\n"
@@ -55,6 +56,34 @@ def test_a_companion_starved_in_flight_is_the_machines(tmp_path, monkeypatch):
     assert environment_fault(f) == f"the first flight's companion was starved: {waits[1]}"
     assert environment_fault(flight(BOOT + ARMED)) is None
     assert environment_fault(flight(BOOT + ARMED + BARO)).endswith(BARO.strip())
+
+
+def system_time_log(path, stamps: list[tuple[float, float]]):
+    """A companion .tlog holding SYSTEM_TIME (host time [unix s], PX4's time [s]), each received as sent."""
+    encoder = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    with open(path, "wb") as out:
+        for unix, boot in stamps:
+            frame = encoder.system_time_encode(int(unix * 1e6), int(boot * 1e3)).pack(encoder)
+            out.write(int(unix * 1e6).to_bytes(8, "big") + frame)
+    return path
+
+
+def test_px4_whose_clock_stops_in_flight_is_the_simulators(tmp_path):
+    steady = [(1000.0 + 0.5 * i, 20.0 + 1.0 * i) for i in range(10)]          # -s 2: 1 s of PX4 per 0.5 s
+    stalled = steady[:5] + [(u + 0.8, b) for u, b in steady[5:]]                 # PX4 lost 0.8 s after the 5th
+    f = flight(BOOT + ARMED)
+    f.spec = FlightSpec("circle", speed=2.0)
+    f.lines, f.exit_time = [(999.0, "phase: streaming\n")], 1010.0
+    f.log_path = system_time_log(tmp_path / "steady.tlog", steady)
+    assert px4_stall(f) is None and environment_fault(f) is None
+    f.log_path = system_time_log(tmp_path / "stalled.tlog", stalled)
+    assert px4_stall(f) == "PX4's clock lost 0.80 s against the host's within 1.30 s (SYSTEM_TIME)"
+    assert environment_fault(f).startswith("the first flight's PX4 stalled")
+    f.action_time = 1002.0                                    # after the spec's action: its consequences
+    assert px4_stall(f) is None
+    f.action_time, f.spec = None, FlightSpec("circle", speed=1.0)    # at -s 1 the steady log is PX4 at twice
+    f.log_path = tmp_path / "steady.tlog"
+    assert px4_stall(f) is None                               # ahead of the host, not behind it
 
 
 def test_px4_instances_wait_for_their_share_of_the_load_budget(tmp_path, monkeypatch):

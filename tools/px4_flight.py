@@ -55,6 +55,7 @@ from tools.px4_sitl import (  # noqa: E402
 )
 
 os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 ACTIONS = ("sigint", "sigkill", "gcs_posctl", "cut_link")
@@ -430,14 +431,46 @@ def _starvations(flight: Px4Flight, pids: list[int]) -> list[str]:
                                                                   kind=sched_guard.Starvation)]
 
 
+PX4_STALL_S = 0.3         # PX4's clock losing this much against real time between two of its SYSTEM_TIME
+
+
+def px4_stall(flight: Px4Flight) -> str | None:
+    """PX4 SITL's own clock stopping in flight, or None: between two SYSTEM_TIME of the companion's log (PX4
+    sends them twice a second, stamped with the host's clock and its own), from the companion's streaming to
+    its end or the spec's action, PX4's time lost ``PX4_STALL_S`` or more against the host's at its speed
+    factor. Lockstep SITL then catches up by running its physics faster than real time, the companion
+    cannot follow, and nothing of it is the companion's: PX4 runs above it and waits for nothing of it."""
+    start = flight.line_time("phase: streaming")
+    if start is None or flight.log_path is None or not Path(flight.log_path).exists():
+        return None
+    end = flight.action_time or flight.exit_time or float("inf")
+    log = mavutil.mavlink_connection(str(flight.log_path), dialect="common", robust_parsing=True)
+    last = None
+    while (msg := log.recv_match(type="SYSTEM_TIME")) is not None:
+        if not start <= msg._timestamp <= end:
+            continue
+        now = (msg.time_unix_usec * 1e-6, msg.time_boot_ms * 1e-3)
+        if last is not None:
+            wall = now[0] - last[0]
+            lost = wall - (now[1] - last[1]) / flight.spec.speed
+            if lost >= PX4_STALL_S:
+                return f"PX4's clock lost {lost:.2f} s against the host's within {wall:.2f} s (SYSTEM_TIME)"
+        last = now
+    return None
+
+
 def environment_fault(flight: Px4Flight) -> str | None:
     """Why a flight tells nothing of the companion, or None: PX4 SITL's sensors stopped
-    (``simulator_fault``), or the machine kept the companion from the CPU in flight (``Px4Flight.starved``)."""
+    (``simulator_fault``), the machine kept the companion from the CPU in flight (``Px4Flight.starved``), or
+    PX4's own clock stopped (``px4_stall``)."""
     fault = simulator_fault(flight)
     if fault is not None:
         return f"PX4 SITL's first flight: {fault}"
     if flight.starved:
         return f"the first flight's companion was starved: {flight.starved[0]}"
+    stall = px4_stall(flight)
+    if stall is not None:
+        return f"the first flight's PX4 stalled: {stall}"
     return None
 
 

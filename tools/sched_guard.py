@@ -7,8 +7,9 @@ and the guard handles both:
 - **A spinning PX4 thread.** The 2026-05 build's Zenoh bridge, once its peer has gone (the companion killed,
   its router killed), busy-loops in one thread at SCHED_FIFO 50: 85-92 % of a core for as long as PX4 runs.
   Two such instances take both cores from every thread below 50, the companions and the harness that would
-  stop them included, and a test session hangs. The guard moves a PX4 thread that used at least
-  ``SPIN_SHARE`` of a core in every sample through ``SPIN_S`` to SCHED_OTHER (a ``Demotion``).
+  stop them included, and a test session hangs. The guard moves a real-time PX4 thread that never slept
+  through ``SPIN_S`` (on a CPU or waiting for one, ``BUSY_SHARE`` of every sample) and ran at least
+  ``SPIN_SHARE`` of a core in each to SCHED_OTHER (a ``Demotion``).
 - **A flight process denied the CPU.** When PX4's instances want more than the cores (a slow machine, PX4
   booting beside flights), the companion waits on the run queue and the flight fails for a reason that is not
   the controller's. The guard reads the kernel's run-queue delay of every thread of each flight process
@@ -39,7 +40,8 @@ from pathlib import Path
 
 GUARD_PRIORITY = 98
 PERIOD_S = 0.5
-SPIN_SHARE = 0.7         # of one core, in every sample through SPIN_S
+SPIN_SHARE = 0.3         # of one core run, in every sample through SPIN_S: the thread gets a core's time
+BUSY_SHARE = 0.9         # of every sample on a CPU or waiting for one: the thread never sleeps
 SPIN_S = 2.0
 STARVED_S = 0.25         # of run-queue delay within one sample: the companion's telemetry turns stale at 0.15-0.3 s
 REALTIME_POLICIES = (1, 2)          # SCHED_FIFO, SCHED_RR
@@ -48,7 +50,6 @@ FLIGHT_PROCESSES = ("companion.flight.cli", "companion.mocap.cli", "tools.zenoh_
 LOCK_DIR = Path(tempfile.gettempdir()) / "px4-sitl-instances"
 LOCK = LOCK_DIR / "sched-guard.lock"
 EVENTS = LOCK_DIR / "sched-guard-events.jsonl"
-CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -67,7 +68,7 @@ class Demotion:
 
     def __str__(self) -> str:
         return (f"thread {self.name!r} ({self.tid}) of PX4 {self.pid} spun at SCHED_FIFO {self.priority}, "
-                f"{100 * self.share:.0f} % of a core for {SPIN_S:g} s: moved to SCHED_OTHER")
+                f"never sleeping, {100 * self.share:.0f} % of a core for {SPIN_S:g} s: moved to SCHED_OTHER")
 
 
 @dataclass(frozen=True)
@@ -152,10 +153,10 @@ def processes() -> tuple[list[int], list[int]]:
 class SchedGuard:
     """The sampling and the verdicts, without the process around them (``check`` once per period)."""
 
-    def __init__(self, share: float = SPIN_SHARE, samples: int = round(SPIN_S / PERIOD_S),
-                 starved: float = STARVED_S):
-        self.share, self.samples, self.starved = share, samples, starved
-        self._ticks: dict[int, dict[int, tuple[str, int, int, int]]] = {}
+    def __init__(self, share: float = SPIN_SHARE, busy: float = BUSY_SHARE,
+                 samples: int = round(SPIN_S / PERIOD_S), starved: float = STARVED_S):
+        self.share, self.busy, self.samples, self.starved = share, busy, samples, starved
+        self._px4: dict[int, dict[int, tuple[str, float, float]]] = {}
         self._busy: dict[tuple[int, int], list[float]] = {}
         self._delays: dict[int, dict[int, tuple[str, float, float]]] = {}
 
@@ -165,13 +166,22 @@ class SchedGuard:
 
     def _spinners(self, pids: list[int], elapsed: float) -> list[Demotion]:
         made = []
-        current = {pid: thread_times(pid) for pid in pids}
+        current = {pid: run_delays(pid) for pid in pids}
         for pid, now in current.items():
-            before = self._ticks.get(pid, {})
-            for tid, (name, ticks, policy, priority) in now.items():
+            before = self._px4.get(pid, {})
+            policies = None
+            for tid, (name, ran, waited) in now.items():
                 key = (pid, tid)
-                used = (ticks - before[tid][1]) / CLOCK_TICKS / elapsed if tid in before else 0.0
-                if policy not in REALTIME_POLICIES or used < self.share:
+                if tid not in before:
+                    continue
+                used = (ran - before[tid][1]) / elapsed
+                queued = (waited - before[tid][2]) / elapsed
+                if used < self.share or used + queued < self.busy:
+                    self._busy.pop(key, None)
+                    continue
+                policies = policies if policies is not None else thread_times(pid)
+                _, _, policy, priority = policies.get(tid, (name, 0, 0, 0))
+                if policy not in REALTIME_POLICIES:
                     self._busy.pop(key, None)
                     continue
                 window = self._busy.setdefault(key, [])
@@ -179,7 +189,7 @@ class SchedGuard:
                 if len(window) >= self.samples and demote(tid):
                     made.append(Demotion(time.time(), pid, tid, name, priority, sum(window) / len(window)))
                     del self._busy[key]
-        self._ticks = current
+        self._px4 = current
         self._busy = {k: v for k, v in self._busy.items() if k[0] in current}
         return made
 
