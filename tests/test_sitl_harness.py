@@ -17,8 +17,16 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_mock.runs.fly_mock import free_port
-from tools import px4_sitl, sched_guard
-from tools.px4_flight import FlightSpec, Px4Flight, _starvations, environment_fault, px4_stall, simulator_fault
+from tools import px4_flight, px4_sitl, sched_guard
+from tools.px4_flight import (
+    FlightSpec,
+    Px4Flight,
+    _starvations,
+    environment_fault,
+    px4_stall,
+    setpoints_dropped,
+    simulator_fault,
+)
 
 BOOT = "INFO  [commander] Ready for takeoff!\nINFO  [mavlink] partner IP: 127.0.0.1\n"
 ARMED = "INFO  [commander] Armed by external command\nINFO  [commander] Takeoff detected\n"
@@ -53,7 +61,7 @@ def test_a_companion_starved_in_flight_is_the_machines(tmp_path, monkeypatch):
     f.action_time = 101.5                                   # the spec's action ends the window
     assert _starvations(f, [8]) == []
     f.starved = _starvations(f, [7])
-    assert environment_fault(f) == f"the first flight's companion was starved: {waits[1]}"
+    assert environment_fault(f) == f"the companion was starved: {waits[1]}"
     assert environment_fault(flight(BOOT + ARMED)) is None
     assert environment_fault(flight(BOOT + ARMED + BARO)).endswith(BARO.strip())
 
@@ -78,12 +86,63 @@ def test_px4_whose_clock_stops_in_flight_is_the_simulators(tmp_path):
     assert px4_stall(f) is None and environment_fault(f) is None
     f.log_path = system_time_log(tmp_path / "stalled.tlog", stalled)
     assert px4_stall(f) == "PX4's clock lost 0.80 s against the host's within 1.30 s (SYSTEM_TIME)"
-    assert environment_fault(f).startswith("the first flight's PX4 stalled")
+    assert environment_fault(f).startswith("PX4 stalled: PX4's clock lost 0.80 s")
     f.action_time = 1002.0                                    # after the spec's action: its consequences
     assert px4_stall(f) is None
     f.action_time, f.spec = None, FlightSpec("circle", speed=1.0)    # at -s 1 the steady log is PX4 at twice
     f.log_path = tmp_path / "steady.tlog"
     assert px4_stall(f) is None                               # ahead of the host, not behind it
+
+
+def control_log(path, stamps: list[float]):
+    """A companion .tlog holding a control record (DEBUG_FLOAT_ARRAY) at each wall time [unix s]."""
+    encoder = mavlink2.MAVLink(None, srcSystem=191, srcComponent=191)
+    with open(path, "wb") as out:
+        for t in stamps:
+            frame = encoder.debug_float_array_encode(int(t * 1e6), b"ctl", 1, [0.0] * 58).pack(encoder)
+            out.write(int(t * 1e6).to_bytes(8, "big") + frame)
+    return path
+
+
+def test_px4_dropping_setpoints_sent_on_time_is_px4s(tmp_path):
+    lost = "PX4: failsafe flags: offboard_control_signal_lost, gcs_connection_lost\n"
+    f = flight(BOOT + ARMED)
+    f.lines = [(100.0, "phase: streaming\n"), (110.0, lost)]
+    f.log_path = control_log(tmp_path / "steady.tlog", [100.0 + 0.004 * i for i in range(2600)])   # 250 Hz
+    assert setpoints_dropped(f).startswith("PX4 lost the offboard signal while the companion stepped")
+    f.log_path = control_log(tmp_path / "gap.tlog", [100.0 + 0.004 * i for i in range(2600) if not
+                                                     108.9 < 100.0 + 0.004 * i < 109.1])
+    assert setpoints_dropped(f) is None                       # a gap of 0.2 s in the companion's own steps
+    f.log_path = control_log(tmp_path / "stopped.tlog", [100.0 + 0.004 * i for i in range(2300)])  # to 109.2 s
+    assert setpoints_dropped(f) is None
+    f.log_path = tmp_path / "steady.tlog"
+    f.lines = f.lines[:1]
+    assert setpoints_dropped(f) is None                       # PX4 never said so
+    f.lines, f.spec = [(100.0, "phase: streaming\n"), (110.0, lost)], FlightSpec("circle", action="cut_link")
+    assert setpoints_dropped(f) is None                       # the spec cut the signal
+
+
+def test_a_spec_is_flown_again_after_each_environment_fault_up_to_twice(tmp_path, monkeypatch):
+    outcomes = iter([["starved"], ["stall"], [], ["starved"], ["starved"], ["starved"]])
+    flown = []
+
+    def fly(spec, log_dir, setup=None):
+        log_dir.mkdir(parents=True, exist_ok=True)
+        f = flight(BOOT + ARMED)
+        f.starved = next(outcomes)
+        flown.append(log_dir)
+        return f
+
+    monkeypatch.setattr(px4_flight, "fly_px4", fly)
+    monkeypatch.setattr(px4_flight, "_save", lambda flight, log_dir: None)
+    monkeypatch.setattr(px4_flight, "px4_stall", lambda f: None)
+    clean = px4_flight.fly_clean(FlightSpec("circle"), tmp_path / "a")
+    assert len(flown) == 3 and clean.starved == []
+    assert clean.reflown == "flight 1: the companion was starved: starved; flight 2: the companion was starved: stall"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "a_fault", "a_fault2"]
+    faulty = px4_flight.fly_clean(FlightSpec("circle"), tmp_path / "b")       # a fault each time: 3 flights
+    assert len(flown) == 6 and faulty.starved == ["starved"] and faulty.reflown.count("flight ") == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "a_fault", "a_fault2", "b", "b_fault", "b_fault2"]
 
 
 def test_px4_instances_wait_for_their_share_of_the_load_budget(tmp_path, monkeypatch):

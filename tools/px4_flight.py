@@ -459,34 +459,75 @@ def px4_stall(flight: Px4Flight) -> str | None:
     return None
 
 
+SETPOINT_GAP_S = 0.1       # the companion's control steps no further apart than this: it streamed
+OFFBOARD_LOSS_WINDOW_S = 1.5   # s before PX4's offboard_control_signal_lost that the companion must have streamed
+
+
+def setpoints_dropped(flight: Px4Flight) -> str | None:
+    """PX4 reporting its offboard signal lost although the companion streamed, or None: the companion printed
+    PX4's failsafe flag offboard_control_signal_lost (a Zenoh flight's failsafe_flags) while its log holds a
+    control step at least every ``SETPOINT_GAP_S`` through the ``OFFBOARD_LOSS_WINDOW_S`` before, longer than
+    PX4's COM_OF_LOSS_T (1 s). PX4 2026-05's Zenoh bridge under load stops taking the setpoints so, for about
+    a second; a companion that stopped sending leaves the gap. Flights whose spec cuts the signal are not
+    asked."""
+    if flight.spec.action is not None or flight.log_path is None or not Path(flight.log_path).exists():
+        return None
+    lost = next((t for t, line in flight.lines if "failsafe flags:" in line
+                 and "offboard_control_signal_lost" in line), None)
+    if lost is None:
+        return None
+    log = mavutil.mavlink_connection(str(flight.log_path), dialect="common", robust_parsing=True)
+    last = lost - OFFBOARD_LOSS_WINDOW_S
+    gap = 0.0
+    while (msg := log.recv_match(type="DEBUG_FLOAT_ARRAY")) is not None:
+        if msg._timestamp < last:
+            continue
+        if msg._timestamp > lost:
+            break
+        gap, last = max(gap, msg._timestamp - last), msg._timestamp
+    gap = max(gap, lost - last)
+    if gap >= SETPOINT_GAP_S:
+        return None
+    return (f"PX4 lost the offboard signal while the companion stepped at least every {1e3 * gap:.0f} ms "
+            f"through the {OFFBOARD_LOSS_WINDOW_S:g} s before")
+
+
 def environment_fault(flight: Px4Flight) -> str | None:
     """Why a flight tells nothing of the companion, or None: PX4 SITL's sensors stopped
-    (``simulator_fault``), the machine kept the companion from the CPU in flight (``Px4Flight.starved``), or
-    PX4's own clock stopped (``px4_stall``)."""
+    (``simulator_fault``), the machine kept the companion from the CPU in flight (``Px4Flight.starved``),
+    PX4's own clock stopped (``px4_stall``), or PX4 dropped setpoints sent on time (``setpoints_dropped``)."""
     fault = simulator_fault(flight)
     if fault is not None:
-        return f"PX4 SITL's first flight: {fault}"
+        return f"PX4 SITL's sensors stopped: {fault}"
     if flight.starved:
-        return f"the first flight's companion was starved: {flight.starved[0]}"
+        return f"the companion was starved: {flight.starved[0]}"
     stall = px4_stall(flight)
     if stall is not None:
-        return f"the first flight's PX4 stalled: {stall}"
+        return f"PX4 stalled: {stall}"
+    dropped = setpoints_dropped(flight)
+    if dropped is not None:
+        return dropped
     return None
 
 
+REFLIGHTS = 2              # at most, of one spec after environment faults
+
+
 def fly_clean(spec: FlightSpec, log_dir: Path, setup_factory: Callable[[], Setup] | None = None) -> Px4Flight:
-    """``fly_px4`` (with a new ``setup_factory()`` each time, if given), and once more after an
-    ``environment_fault`` (the first flight's directory stays, with ``_fault`` appended); the second flight
-    carries the fault in ``reflown``."""
-    flight = fly_px4(spec, log_dir, setup=setup_factory() if setup_factory else None)
-    fault = environment_fault(flight)
-    if fault is None:
-        return flight
-    log_dir.rename(log_dir.with_name(log_dir.name + "_fault"))
-    flight = fly_px4(spec, log_dir, setup=setup_factory() if setup_factory else None)
-    flight.reflown = fault
-    _save(flight, log_dir)
-    return flight
+    """``fly_px4`` (with a new ``setup_factory()`` each time, if given), and again after an
+    ``environment_fault``, up to ``REFLIGHTS`` times: each faulted flight's directory stays, with ``_fault``
+    (``_fault2``, ...) appended, and the last flight carries the faults in ``reflown``."""
+    faults: list[str] = []
+    while True:
+        flight = fly_px4(spec, log_dir, setup=setup_factory() if setup_factory else None)
+        if faults:
+            flight.reflown = "; ".join(f"flight {i}: {fault}" for i, fault in enumerate(faults, 1))
+            _save(flight, log_dir)
+        fault = environment_fault(flight)
+        if fault is None or len(faults) == REFLIGHTS:
+            return flight
+        faults.append(fault)
+        log_dir.rename(log_dir.with_name(log_dir.name + "_fault" + (str(len(faults)) if len(faults) > 1 else "")))
 
 
 def fly_many(specs: list[FlightSpec], concurrency: int = 6, stagger: float = 1.0,
